@@ -1,0 +1,66 @@
+"""The ``rebar`` command line: one sub-command per module in :mod:`training.commands`.
+
+Each module there defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``;
+add new commands to ``COMMANDS`` below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+COMMANDS = (
+    "demo",
+    "collect",
+    "train_bc",
+    "train_rl",
+    "rollout",
+    "evaluate",
+    "verify",
+    "plot",
+)
+
+
+def _available() -> list:
+    modules = []
+    for name in COMMANDS:
+        try:
+            modules.append(importlib.import_module(f"training.commands.{name}"))
+        except ModuleNotFoundError as err:
+            if err.name != f"training.commands.{name}":
+                raise
+    return modules
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``rebar`` with every available sub-command."""
+    parser = argparse.ArgumentParser(
+        prog="rebar",
+        description="Train multi-agent ReLU policies and verify they do not collide (ReBAR).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for module in _available():
+        p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``rebar`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError) as err:
+        print(f"rebar {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
