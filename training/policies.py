@@ -1,0 +1,373 @@
+"""Verifiable ReLU policies: torch MLPs <-> :class:`shield.network.ReLUNetwork`, files, policy sets.
+
+A policy is an MLP of ``Linear`` and ``ReLU`` layers only, ``u = W_L relu(... relu(W_0 y + b_0))
++ b_L``, clipped to the control box U by whoever applies it. On disk it is what the verifier reads:
+``agent_<i>.npz`` holding ``W0, b0, W1, b1, ...`` (torch ``Linear`` layout, via
+:func:`shield.network.save_network`) plus an optional ``agent_<i>.json`` beside it (architecture,
+scenario, agent, expert, data size, losses, and the ``sha256`` of the weights).
+
+A *policy directory* holds one file per agent. :func:`load_policy_set` reads our own layout
+(``agent_0.npz ... agent_{N-1}.npz``) and the paper's released one
+(``avoid_agent_1.npz ...`` or ``avoid_agent_<k>_<epoch>.npz``, 1-based agents; the latest common
+epoch unless one is asked for), and returns a :class:`PolicySet`: a callable
+``(B, N, D) -> (B, N, 2)`` like the experts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import nn
+
+from rebar_env.system import MultiAgentSystem
+from shield.network import ReLUNetwork, load_network, save_network
+from training.io import write_json
+
+__all__ = [
+    "FORMAT",
+    "PolicySet",
+    "load_policy",
+    "load_policy_set",
+    "make_mlp",
+    "module_to_network",
+    "network_to_module",
+    "policy_paths",
+    "save_policy",
+]
+
+FORMAT = "rebar-relu-policy/1"
+"""The ``format`` field of a policy's JSON sidecar."""
+
+_OURS = re.compile(r"^agent_(\d+)\.npz$")
+_PAPER = re.compile(r"^avoid_agent_(\d+)(?:_(\d+))?\.npz$")
+
+
+# -- torch <-> ReLUNetwork ----------------------------------------------------------------------
+def make_mlp(
+    input_dim: int,
+    hidden_sizes: Sequence[int],
+    output_dim: int = 2,
+    dtype: torch.dtype = torch.float64,
+) -> nn.Sequential:
+    """``Linear, ReLU, Linear, ReLU, ..., Linear``: the only architecture the verifier accepts.
+
+    :param input_dim: size of the input (the joint state, ``N * 4``).
+    :param hidden_sizes: width of each hidden layer, e.g. ``[10, 10]``.
+    :param output_dim: size of the output (the control, 2).
+    :param dtype: parameter dtype (float64 by default, so the ``.npz`` holds exactly what trained).
+    """
+    sizes = [int(input_dim), *(int(h) for h in hidden_sizes), int(output_dim)]
+    if any(s < 1 for s in sizes):
+        raise ValueError(f"hidden_sizes: every layer needs at least one unit, got {sizes}")
+    layers: list[nn.Module] = []
+    for k in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[k], sizes[k + 1], dtype=dtype))
+        if k < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _flatten(module: nn.Module) -> list[nn.Module]:
+    if isinstance(module, nn.Sequential):
+        return [m for child in module for m in _flatten(child)]
+    return [module]
+
+
+def module_to_network(module: nn.Module, source: str = "<torch>") -> ReLUNetwork:
+    """Extract the ``W, b`` arrays of a ``Linear``/``ReLU`` MLP (``Identity``/``Flatten`` skipped).
+
+    :param module: an ``nn.Sequential`` (possibly nested) or a single ``nn.Linear``.
+    :param source: name used in error messages.
+    :raises ValueError: a layer other than ``Linear``/``ReLU``, two ``Linear`` without a ``ReLU``
+        between them, a ``ReLU`` after the last ``Linear``, or a ``Linear`` without bias.
+    """
+    weights: list[NDArray[np.float64]] = []
+    biases: list[NDArray[np.float64]] = []
+    pending_relu = False
+    for k, layer in enumerate(_flatten(module)):
+        if isinstance(layer, (nn.Identity, nn.Flatten)):
+            continue
+        if isinstance(layer, nn.Linear):
+            if weights and not pending_relu:
+                raise ValueError(f"{source}: layer {k}: two Linear layers without a ReLU between")
+            if layer.bias is None:
+                raise ValueError(f"{source}: layer {k}: Linear without bias is not supported")
+            weights.append(layer.weight.detach().cpu().to(torch.float64).numpy().copy())
+            biases.append(layer.bias.detach().cpu().to(torch.float64).numpy().copy())
+            pending_relu = False
+        elif isinstance(layer, nn.ReLU):
+            if not weights or pending_relu:
+                raise ValueError(f"{source}: layer {k}: ReLU must follow a Linear layer")
+            pending_relu = True
+        else:
+            raise ValueError(
+                f"{source}: layer {k} is {type(layer).__name__}; a verifiable policy has only "
+                "Linear and ReLU layers"
+            )
+    if not weights:
+        raise ValueError(f"{source}: no Linear layer found")
+    if pending_relu:
+        raise ValueError(f"{source}: ends with a ReLU; the last layer must be Linear")
+    return ReLUNetwork(tuple(weights), tuple(biases), source=source)
+
+
+def network_to_module(net: ReLUNetwork, dtype: torch.dtype = torch.float64) -> nn.Sequential:
+    """The torch MLP with exactly ``net``'s weights (float64 unless asked otherwise).
+
+    :param net: the network.
+    :param dtype: parameter dtype.
+    """
+    sizes = [net.input_dim, *net.hidden_sizes, net.output_dim]
+    module = make_mlp(sizes[0], sizes[1:-1], sizes[-1], dtype=dtype)
+    linears = [m for m in module if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for lin, w, b in zip(linears, net.weights, net.biases, strict=True):
+            lin.weight.copy_(torch.as_tensor(w, dtype=dtype))
+            lin.bias.copy_(torch.as_tensor(b, dtype=dtype))
+    return module
+
+
+# -- files --------------------------------------------------------------------------------------
+def save_policy(
+    policy: ReLUNetwork | nn.Module, path: str | os.PathLike, **metadata: Any
+) -> ReLUNetwork:
+    """Write ``path`` (``.npz``, the verifier's format) and its JSON sidecar, both atomically.
+
+    :param policy: a :class:`ReLUNetwork` or a ``Linear``/``ReLU`` torch module.
+    :param path: the ``.npz`` file; the JSON goes to the same name with ``.json``.
+    :param metadata: extra JSON fields (scenario, agent, expert, data size, losses, ...).
+    :return: the saved network (its ``sha256()`` is in the JSON).
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"{path}: a policy file must end in .npz")
+    net = policy if isinstance(policy, ReLUNetwork) else module_to_network(policy, str(path))
+    save_network(net, path)
+    meta = {
+        "format": FORMAT,
+        "weights": path.name,
+        "architecture": {
+            "input_dim": net.input_dim,
+            "hidden_sizes": net.hidden_sizes,
+            "output_dim": net.output_dim,
+            "activation": "relu",
+            "layers": "Linear,ReLU,...,Linear",
+        },
+        "sha256": net.sha256(),
+        **metadata,
+    }
+    write_json(path.with_suffix(".json"), meta)
+    return net
+
+
+def load_policy(
+    path: str | os.PathLike, input_dim: int | None = None, output_dim: int | None = 2
+) -> tuple[ReLUNetwork, dict[str, Any] | None]:
+    """Load one policy file and check its JSON sidecar if it has one.
+
+    :param path: the ``.npz``.
+    :param input_dim: the input size the scenario needs (checked).
+    :param output_dim: the control size (checked unless ``None``).
+    :return: the network and the sidecar's content (``None`` without sidecar).
+    :raises FileNotFoundError: no such file.
+    :raises ValueError: not a ReLU policy, wrong sizes, or a sidecar that disagrees with the
+        weights (activation other than ReLU, different architecture or sha256).
+    """
+    path = Path(path)
+    net = load_network(path, input_dim=input_dim)
+    if output_dim is not None and net.output_dim != output_dim:
+        raise ValueError(
+            f"{path}: the policy gives {net.output_dim} outputs but a control has {output_dim}"
+        )
+    side = path.with_suffix(".json")
+    meta: dict[str, Any] | None = None
+    if side.is_file():
+        try:
+            meta = json.loads(side.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{side}: not valid JSON ({err})") from None
+        arch = meta.get("architecture", {})
+        act = arch.get("activation", "relu")
+        if str(act).lower() != "relu":
+            raise ValueError(f"{side}: activation {act!r}; only ReLU policies can be verified")
+        hidden = arch.get("hidden_sizes")
+        if hidden is not None and list(hidden) != net.hidden_sizes:
+            raise ValueError(
+                f"{side}: says hidden sizes {hidden} but {path.name} has {net.hidden_sizes}"
+            )
+        digest = meta.get("sha256")
+        if digest is not None and digest != net.sha256():
+            raise ValueError(
+                f"{side}: sha256 does not match the weights in {path.name} (file changed?)"
+            )
+    return net, meta
+
+
+def policy_paths(
+    directory: str | os.PathLike, n_agents: int, epoch: int | None = None
+) -> list[Path]:
+    """The per-agent policy files of a directory, in agent order.
+
+    Our layout ``agent_0.npz ...`` wins; otherwise the paper's ``avoid_agent_<k>[_<epoch>].npz``
+    (1-based ``k``; the highest epoch every agent has, unless ``epoch`` is given).
+
+    :param directory: the policy directory.
+    :param n_agents: how many agents the scenario has.
+    :param epoch: which epoch of the paper's layout to take.
+    :raises FileNotFoundError: no such directory or a missing agent.
+    :raises ValueError: more policies than agents.
+    """
+    d = Path(directory)
+    if not d.is_dir():
+        raise FileNotFoundError(f"policy directory not found: {d}")
+    names = sorted(p.name for p in d.iterdir() if p.suffix == ".npz")
+    ours = {int(m.group(1)): d / n for n in names if (m := _OURS.match(n))}
+    if ours:
+        extra = sorted(i for i in ours if i >= n_agents)
+        if extra:
+            raise ValueError(
+                f"{d}: has policies for agents {extra} but the scenario has {n_agents} agents"
+            )
+        missing = [f"agent_{i}.npz" for i in range(n_agents) if i not in ours]
+        if missing:
+            raise FileNotFoundError(f"{d}: missing {', '.join(missing)}")
+        return [ours[i] for i in range(n_agents)]
+    paper: dict[int, dict[int | None, Path]] = {}
+    for n in names:
+        if m := _PAPER.match(n):
+            ep = None if m.group(2) is None else int(m.group(2))
+            paper.setdefault(int(m.group(1)), {})[ep] = d / n
+    if not paper:
+        raise FileNotFoundError(
+            f"{d}: no policy files (expected agent_0.npz ... agent_{n_agents - 1}.npz)"
+        )
+    extra = sorted(k for k in paper if not 1 <= k <= n_agents)
+    if extra:
+        raise ValueError(
+            f"{d}: has policies for agents {extra} (1-based) but the scenario has {n_agents}"
+        )
+    missing = [k for k in range(1, n_agents + 1) if k not in paper]
+    if missing:
+        raise FileNotFoundError(f"{d}: missing avoid_agent_{missing[0]}*.npz")
+    if epoch is None:
+        common = set.intersection(*(set(paper[k]) for k in range(1, n_agents + 1)))
+        if not common:
+            raise FileNotFoundError(f"{d}: no epoch that every agent has")
+        epoch = max(common, key=lambda e: -1 if e is None else e)
+    out = []
+    for k in range(1, n_agents + 1):
+        if epoch not in paper[k]:
+            have = sorted(e for e in paper[k] if e is not None)
+            raise FileNotFoundError(f"{d}: no epoch {epoch} for agent {k} (has {have})")
+        out.append(paper[k][epoch])
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PolicySet:
+    """One ReLU policy per agent, applied like an expert: ``(B, N, D) -> (B, N, 2)`` inside U.
+
+    :param networks: agent ``i``'s network is ``networks[i]``.
+    :param u_low: lower control limits ``(N, 2)``.
+    :param u_high: upper control limits ``(N, 2)``.
+    :param sources: where each network came from.
+    :param metadata: each network's JSON sidecar (``None`` if it had none).
+    """
+
+    networks: tuple[ReLUNetwork, ...]
+    u_low: NDArray[np.float64]
+    u_high: NDArray[np.float64]
+    sources: tuple[str, ...] = ()
+    metadata: tuple[dict[str, Any] | None, ...] = field(default=())
+
+    @classmethod
+    def for_system(
+        cls, networks: Sequence[ReLUNetwork], system: MultiAgentSystem, **kw: Any
+    ) -> PolicySet:
+        """A policy set with the control limits of ``system`` (sizes checked).
+
+        :param networks: one network per agent.
+        :param system: the system description.
+        """
+        if len(networks) != system.n_agents:
+            raise ValueError(
+                f"networks: {len(networks)} policies for a system of {system.n_agents} agents"
+            )
+        for i, net in enumerate(networks):
+            if net.input_dim != system.joint_state_dim or net.output_dim != system.control_dim:
+                raise ValueError(
+                    f"{net.source}: agent {i}'s policy maps {net.input_dim} -> {net.output_dim}, "
+                    f"the scenario needs {system.joint_state_dim} -> {system.control_dim}"
+                )
+        kw.setdefault("sources", tuple(n.source for n in networks))
+        return cls(tuple(networks), system.u_low.copy(), system.u_high.copy(), **kw)
+
+    @property
+    def n_agents(self) -> int:
+        """Number of agents."""
+        return len(self.networks)
+
+    def sha256(self) -> list[str]:
+        """The weight hash of every agent's network."""
+        return [n.sha256() for n in self.networks]
+
+    def agent_policy(self, i: int) -> Callable[[ArrayLike], NDArray[np.float64]]:
+        """Agent ``i``'s policy ``(B, D) -> (B, 2)``, clipped to its U.
+
+        :param i: the agent.
+        """
+        net, lo, hi = self.networks[i], self.u_low[i], self.u_high[i]
+
+        def policy(obs: ArrayLike) -> NDArray[np.float64]:
+            return np.clip(net(obs), lo, hi)
+
+        return policy
+
+    def __call__(self, obs: ArrayLike) -> NDArray[np.float64]:
+        """Controls for observations ``(B, N, D)`` (agent ``i`` sees ``obs[:, i]``) or ``(N, D)``.
+
+        :param obs: the observations.
+        :return: controls ``(B, N, 2)`` (or ``(N, 2)``) clipped to U.
+        """
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim < 2 or obs.shape[-2] != self.n_agents:
+            raise ValueError(
+                f"obs: expected shape (B, {self.n_agents}, D) or ({self.n_agents}, D), "
+                f"got {obs.shape}"
+            )
+        out = np.stack([net(obs[..., i, :]) for i, net in enumerate(self.networks)], axis=-2)
+        return np.clip(out, self.u_low, self.u_high)
+
+
+def load_policy_set(
+    path: str | os.PathLike | Sequence[str | os.PathLike],
+    system: MultiAgentSystem,
+    epoch: int | None = None,
+) -> PolicySet:
+    """Load a policy directory (or a list of files, one per agent) for ``system``.
+
+    :param path: a directory (see :func:`policy_paths`) or one ``.npz`` per agent.
+    :param system: the scenario's system description (sizes and control limits).
+    :param epoch: the epoch to take from the paper's ``avoid_agent_<k>_<epoch>.npz`` layout.
+    :raises FileNotFoundError: missing directory or file.
+    :raises ValueError: a bad policy file (the message names it).
+    """
+    if isinstance(path, (str, os.PathLike)):
+        files = policy_paths(path, system.n_agents, epoch)
+    else:
+        files = [Path(p) for p in path]
+    nets, metas = [], []
+    for f in files:
+        net, meta = load_policy(f, input_dim=system.joint_state_dim, output_dim=system.control_dim)
+        nets.append(net)
+        metas.append(meta)
+    return PolicySet.for_system(nets, system, metadata=tuple(metas))
