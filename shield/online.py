@@ -1,0 +1,350 @@
+"""The online check: is the uncertain current state certified collision-free at the next step?
+
+For each pair ``(i, j)`` the measured relative position ``m = y_j - y_i`` is uncertain within the
+box ``|Delta - m| <= eps_i + eps_j`` (positions), or within a user polytope ``A Delta <= b``. The
+pair is *certified* when that set misses the pair's RBPOA ``{Delta : c_k . Delta >= o_k}``: the
+true relative position is then outside the over-approximated backprojection set, so under the
+verified policies the pair cannot be in the collision set at the next step (the paper's online LP,
+eq. (online)). Steps ``k = 1..tau`` of a multi-step certificate are checked the same way.
+
+Two backends give the same answer:
+
+``exact`` (default)
+    A separating-axis test on arrays over all states, pairs and facets at once. Two convex
+    polygons are disjoint iff one of their facet normals separates them; the normals are the RBPOA
+    directions (tested against the box's support) and the box axes (tested against the RBPOA's
+    extents, precomputed once per pair).
+``highs``
+    The LP itself, one reusable HiGHS model per pair and step (built once; only the column
+    bounds change per query); infeasible means certified.
+
+Both are conservative at the solver's tolerance: a set that comes within ``tol`` (1e-7, HiGHS's
+primal feasibility tolerance) of the RBPOA is *not* certified.
+
+The certificate assumes the true joint state lies in the domain X and measurements are clipped to
+X; a measurement whose uncertainty box is not strictly inside X (for any agent, since every
+policy sees the whole joint state) says nothing about the true state, so such states are reported
+``outside_domain`` and not certified unless ``assume_in_domain=True``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rebar_env.system import POSITION, MultiAgentSystem
+
+__all__ = ["CheckResult", "OnlineChecker", "PairSets", "BACKENDS"]
+
+BACKENDS = ("exact", "highs")
+DEFAULT_TOL = 1e-7
+
+
+@dataclass(frozen=True)
+class PairSets:
+    """The RBPOAs of one pair, one per step: ``directions[k] . Delta >= offsets[k]``.
+
+    :param agents: ``(i, j)`` with ``Delta = p_j - p_i``.
+    :param directions: per step, ``(K, 2)``.
+    :param offsets: per step, ``(K,)``; ``-inf`` means no constraint in that direction.
+    :param empty: per step, whether the backprojection set is empty (nothing can collide).
+    """
+
+    agents: tuple[int, int]
+    directions: tuple[NDArray[np.float64], ...]
+    offsets: tuple[NDArray[np.float64], ...]
+    empty: tuple[bool, ...]
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """Outcome of :meth:`OnlineChecker.check` for ``B`` states and ``P`` pairs.
+
+    :param certified: ``(B, P)``, the pair cannot collide at the next ``steps`` steps under the
+        verified policies (its uncertainty set misses the RBPOA of every step up to ``steps``).
+    :param outside_domain: ``(B, P)``, the uncertainty box leaves X: nothing is claimed.
+    :param intersects: ``(B, P)``, the uncertainty set meets an RBPOA (not certified).
+    :param pairs: the pair list, in column order.
+    :param seconds: wall time of the check.
+    """
+
+    certified: NDArray[np.bool_]
+    outside_domain: NDArray[np.bool_]
+    intersects: NDArray[np.bool_]
+    pairs: list[tuple[int, int]]
+    seconds: float
+
+    @property
+    def status(self) -> NDArray[np.str_]:
+        """``(B, P)`` strings: ``"certified"``, ``"not_certified"`` or ``"outside_domain"``."""
+        out = np.where(self.certified, "certified", "not_certified")
+        return np.where(self.outside_domain, "outside_domain", out)
+
+
+class OnlineChecker:
+    """Certify uncertain joint states against a set of per-pair RBPOAs.
+
+    :param system: the system the RBPOAs were computed for (noise radii, domain, agent count).
+    :param pair_sets: one :class:`PairSets` per verified pair (any subset of the pairs).
+    :param tol: conservative margin: a set closer than ``tol`` to an RBPOA is not certified.
+    """
+
+    def __init__(
+        self,
+        system: MultiAgentSystem,
+        pair_sets: Sequence[PairSets],
+        tol: float = DEFAULT_TOL,
+    ) -> None:
+        if not pair_sets:
+            raise ValueError("pair_sets: need at least one verified pair")
+        steps = {len(p.offsets) for p in pair_sets}
+        if len(steps) != 1:
+            raise ValueError(f"pair_sets: every pair needs the same number of steps, got {steps}")
+        self.system = system
+        self.tol = float(tol)
+        self.pairs: list[tuple[int, int]] = [tuple(map(int, p.agents)) for p in pair_sets]
+        for i, j in self.pairs:
+            if not (0 <= i < j < system.n_agents):
+                raise ValueError(f"pair_sets: bad pair ({i}, {j}) for {system.n_agents} agents")
+        self.n_steps = steps.pop()
+        self._pi = np.array([p[0] for p in self.pairs])
+        self._pj = np.array([p[1] for p in self.pairs])
+        self._pair_sets = list(pair_sets)
+        k_max = max(len(d) for p in pair_sets for d in p.directions)
+        n_pairs = len(pair_sets)
+        # Padded arrays (steps, P, K): padding facets have offset -inf and never separate.
+        self._dirs = np.zeros((self.n_steps, n_pairs, k_max, 2))
+        self._dirs[..., 0] = 1.0
+        self._offs = np.full((self.n_steps, n_pairs, k_max), -np.inf)
+        self._empty = np.zeros((self.n_steps, n_pairs), dtype=bool)
+        # Extents of each RBPOA along the box axes: (steps, P, 4) = min x, max x, min y, max y.
+        unbounded = np.array([-np.inf, np.inf, -np.inf, np.inf])
+        self._extent = np.tile(unbounded, (self.n_steps, n_pairs, 1))
+        for p, sets in enumerate(pair_sets):
+            for s in range(self.n_steps):
+                d = np.asarray(sets.directions[s], dtype=np.float64).reshape(-1, 2)
+                o = np.asarray(sets.offsets[s], dtype=np.float64).reshape(-1)
+                if d.shape[0] != o.shape[0]:
+                    raise ValueError(
+                        f"pair {sets.agents} step {s + 1}: {d.shape[0]} directions but "
+                        f"{o.shape[0]} offsets"
+                    )
+                if np.any(np.isnan(o)) or np.any(o == np.inf):
+                    raise ValueError(f"pair {sets.agents} step {s + 1}: offsets must be < inf")
+                self._dirs[s, p, : len(d)] = d
+                self._offs[s, p, : len(o)] = o
+                self._empty[s, p] = bool(sets.empty[s])
+                if not sets.empty[s]:
+                    self._extent[s, p] = _extents(d, o)
+        self._abs_dirs = np.abs(self._dirs)
+        eps_pos = system.eps[:, POSITION]
+        self._radius = eps_pos[self._pi] + eps_pos[self._pj]  # (P, 2)
+        self._lo, self._hi, self._strict = _domain_test(system)
+        self._highs: dict[tuple[int, int], object] = {}
+
+    # -- public -------------------------------------------------------------------------------
+    def check(
+        self,
+        y: ArrayLike,
+        *,
+        steps: int = 1,
+        backend: str = "exact",
+        assume_in_domain: bool = False,
+    ) -> CheckResult:
+        """Check measured joint states.
+
+        :param y: measured joint state ``(N*4,)`` or a batch ``(B, N*4)`` (or ``(B, N, 4)``).
+        :param steps: how many steps ahead to certify (at most the certificate's horizon).
+        :param backend: ``"exact"`` (vectorised separating axes) or ``"highs"`` (the LP).
+        :param assume_in_domain: trust that the true state is in X even when the uncertainty box
+            around the measurement reaches the boundary of X.
+        :return: a :class:`CheckResult` with ``(B, P)`` arrays (``B = 1`` for a single state).
+        """
+        start = time.perf_counter()
+        x = self._as_states(y)
+        if not 1 <= steps <= self.n_steps:
+            raise ValueError(f"steps: must be in 1..{self.n_steps}, got {steps}")
+        center = x[:, self._pj, POSITION] - x[:, self._pi, POSITION]  # (B, P, 2)
+        if backend == "exact":
+            hits = self._intersects_exact(center, steps)
+        elif backend == "highs":
+            hits = self._intersects_highs(center, steps)
+        else:
+            raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if assume_in_domain:
+            outside = np.zeros_like(hits)
+        else:
+            inside = np.where(
+                self._strict, (x > self._lo) & (x < self._hi), (x >= self._lo) & (x <= self._hi)
+            )
+            joint_ok = np.all(inside, axis=(1, 2))
+            outside = np.repeat(~joint_ok[:, None], len(self.pairs), axis=1)
+        certified = ~hits & ~outside
+        return CheckResult(certified, outside, hits, list(self.pairs), time.perf_counter() - start)
+
+    def check_polytope(self, pair: int, A: ArrayLike, b: ArrayLike, *, steps: int = 1) -> bool:
+        """Whether the polytope ``A Delta <= b`` (an estimator's uncertainty set for the relative
+        position of pair number ``pair``) misses the pair's RBPOAs up to ``steps`` (exact test).
+
+        :raises ValueError: when the polytope is empty or unbounded.
+        """
+        from rebar_env.geometry import Polygon
+
+        poly = Polygon(np.asarray(A, dtype=float), np.asarray(b, dtype=float))
+        verts = poly.vertices
+        for s in range(steps):
+            if self._empty[s, pair]:
+                continue
+            d, o = self._dirs[s, pair], self._offs[s, pair]
+            if np.any(np.max(verts @ d.T, axis=0) < o - self.tol):
+                continue  # an RBPOA facet separates
+            # The polytope's facets: min over the RBPOA of a . Delta, by LP on the RBPOA.
+            sets = self._pair_sets[pair]
+            mins = _support_lp(sets.directions[s], sets.offsets[s], poly.H)
+            if np.any(mins > poly.d + self.tol):
+                continue
+            return False
+        return True
+
+    # -- backends -----------------------------------------------------------------------------
+    def _intersects_exact(self, center: NDArray, steps: int) -> NDArray[np.bool_]:
+        hits = np.zeros(center.shape[:2], dtype=bool)
+        r = self._radius
+        for s in range(steps):
+            # Facet k separates when the box's max of c . Delta is below the offset.
+            box_max = np.einsum("bpd,pkd->bpk", center, self._dirs[s]) + np.einsum(
+                "pkd,pd->pk", self._abs_dirs[s], r
+            )
+            sep_facet = np.any(box_max < self._offs[s] - self.tol, axis=-1)
+            ext = self._extent[s]
+            sep_axis = (
+                (center[..., 0] + r[:, 0] < ext[:, 0] - self.tol)
+                | (center[..., 0] - r[:, 0] > ext[:, 1] + self.tol)
+                | (center[..., 1] + r[:, 1] < ext[:, 2] - self.tol)
+                | (center[..., 1] - r[:, 1] > ext[:, 3] + self.tol)
+            )
+            hits |= ~(sep_facet | sep_axis | self._empty[s])
+        return hits
+
+    def _intersects_highs(self, center: NDArray, steps: int) -> NDArray[np.bool_]:
+        import highspy
+
+        hits = np.zeros(center.shape[:2], dtype=bool)
+        r = self._radius
+        for s in range(steps):
+            for p in range(len(self.pairs)):
+                if self._empty[s, p]:
+                    continue
+                h = self._model(s, p)
+                for b in range(center.shape[0]):
+                    lo = center[b, p] - r[p] - self.tol
+                    hi = center[b, p] + r[p] + self.tol
+                    h.changeColsBounds(2, np.array([0, 1], dtype=np.int32), lo, hi)
+                    h.run()
+                    status = h.getModelStatus()
+                    if status == highspy.HighsModelStatus.kInfeasible:
+                        continue
+                    if status != highspy.HighsModelStatus.kOptimal:
+                        name = h.modelStatusToString(status)
+                        raise RuntimeError(f"HiGHS online LP ended with {name}")
+                    hits[b, p] = True
+        return hits
+
+    def _model(self, step: int, pair: int):
+        key = (step, pair)
+        if key not in self._highs:
+            self._highs[key] = _build_lp(self._dirs[step, pair], self._offs[step, pair])
+        return self._highs[key]
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _as_states(self, y: ArrayLike) -> NDArray[np.float64]:
+        arr = np.asarray(y, dtype=np.float64)
+        n, nx = self.system.n_agents, self.system.state_dim
+        if arr.shape == (n * nx,) or arr.shape == (n, nx):
+            arr = arr.reshape(1, n, nx)
+        elif arr.ndim == 2 and arr.shape[1] == n * nx:
+            arr = arr.reshape(-1, n, nx)
+        elif not (arr.ndim == 3 and arr.shape[1:] == (n, nx)):
+            raise ValueError(
+                f"y: expected the measured joint state ({n * nx},) or a batch (B, {n * nx}), "
+                f"got shape {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("y: contains NaN or infinite values")
+        return arr
+
+
+def _domain_test(system: MultiAgentSystem) -> tuple[NDArray, NDArray, NDArray[np.bool_]]:
+    """Bounds on a measurement that prove the true state is in X, per agent and component.
+
+    With noise ``eps > 0`` a measurement ``y = clip(s + e, X)`` with ``y - eps >= x_low`` and
+    ``y + eps <= x_high`` implies ``s`` in ``[x_low, x_high]`` (if ``s > x_high`` then
+    ``y > x_high - eps``). With ``eps = 0`` the measurement is ``clip(s)``: a value strictly inside
+    proves it, one on the boundary does not, unless the component is *set by the control alone*
+    (its row of ``A`` is zero, e.g. a single integrator's velocity) and every control in U puts it
+    in X, so it can never leave X whatever the state was.
+    """
+    lo = system.x_low + system.eps
+    hi = system.x_high - system.eps
+    b_pos, b_neg = np.clip(system.B, 0, None), np.clip(system.B, None, 0)
+    reach_hi = (
+        np.einsum("nij,nj->ni", b_pos, system.u_high)
+        + np.einsum("nij,nj->ni", b_neg, system.u_low)
+        + system.c
+    )
+    reach_lo = (
+        np.einsum("nij,nj->ni", b_pos, system.u_low)
+        + np.einsum("nij,nj->ni", b_neg, system.u_high)
+        + system.c
+    )
+    control_set = np.all(system.A == 0.0, axis=2)
+    invariant = control_set & (reach_lo >= system.x_low) & (reach_hi <= system.x_high)
+    strict = (system.eps == 0.0) & ~invariant
+    return lo, hi, strict
+
+
+def _build_lp(directions: NDArray, offsets: NDArray):
+    """A 2-column feasibility LP ``{Delta : c_k . Delta >= o_k}``; bounds set per query."""
+    import highspy
+
+    from shield.highs import new_highs
+
+    h = new_highs(presolve="off")
+    finite = np.isfinite(offsets)
+    d, o = directions[finite], offsets[finite]
+    inf = highspy.kHighsInf
+    h.addVars(2, np.array([-inf, -inf]), np.array([inf, inf]))
+    k = d.shape[0]
+    if k:
+        starts = np.arange(0, 2 * k, 2, dtype=np.int32)
+        index = np.tile(np.array([0, 1], dtype=np.int32), k)
+        h.addRows(k, o, np.full(k, inf), 2 * k, starts, index, d.reshape(-1))
+    return h
+
+
+def _support_lp(directions: NDArray, offsets: NDArray, normals: NDArray) -> NDArray[np.float64]:
+    """``min a . Delta`` over ``{c_k . Delta >= o_k}`` for each row ``a`` of ``normals``."""
+    import highspy
+
+    h = _build_lp(np.asarray(directions, float), np.asarray(offsets, float))
+    out = np.empty(len(normals))
+    for n, a in enumerate(normals):
+        h.changeColsCost(2, np.array([0, 1], dtype=np.int32), np.asarray(a, dtype=float))
+        h.run()
+        status = h.getModelStatus()
+        if status == highspy.HighsModelStatus.kOptimal:
+            out[n] = h.getInfo().objective_function_value
+        else:
+            out[n] = -np.inf  # unbounded, or an empty RBPOA: no separation claimed from it
+    return out
+
+
+def _extents(directions: NDArray, offsets: NDArray) -> NDArray[np.float64]:
+    """``[min x, max x, min y, max y]`` of ``{c_k . Delta >= o_k}`` (``+-inf`` if unbounded)."""
+    axes = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    mins = _support_lp(directions, offsets, axes)
+    return np.array([mins[0], -mins[1], mins[2], -mins[3]])
