@@ -1,0 +1,432 @@
+"""The batched numpy core: ``B`` copies of a scenario with ``N`` agents each, stepped at once.
+
+:class:`BatchedCore` is the engine under every front end: the PettingZoo parallel environment
+(:class:`rebar_env.env.RebarParallelEnv`, ``B = 1``), the Gymnasium single-agent view and the fast
+data-collection / vectorised-env paths of ``training``. It works on arrays only; nothing in a step
+loops over agents or environments in Python.
+
+Shapes (``B`` environments, ``N`` agents, ``D = 4 N`` the joint state size, ``P = N (N - 1) / 2``
+agent pairs in :attr:`MultiAgentSystem.pairs` order)::
+
+    state            (B, N, 4)   float64   true joint state
+    measured         (B, M, N, 4) float64  measurement(s) of it; M = 1 (shared) or N (independent)
+    observations     (B, N, D)   float32   what each agent's policy sees (flattened measurement)
+    shared_obs       (B, D)      float32   the one shared measurement (shared model only)
+    actions          (B, N, 2)             controls; clipped to U before use
+    rewards          (B, N)      float64
+    goal_reached     (B, N)      bool      agent within ``goal_radius`` (L2) of its goal
+    pair_collided    (B, P)      bool      relative position of the pair in the collision set
+    collided         (B, N)      bool      agent is part of at least one colliding pair
+    out_of_domain    (B, N)      bool      agent's true state is outside X
+    terminated       (B,)        bool      all goals reached (or a collision, if so configured)
+    truncated        (B,)        bool      ``max_steps`` reached without termination
+    steps            (B,)        int64     steps taken in the current episode
+
+Rewards (per agent and step)::
+
+    r = (dist_before - dist_after) - collision_penalty * collided - control_cost * |u_clipped|^2
+
+where ``dist`` is the L2 distance of the agent's position to its goal.
+
+Resetting is explicit: the core never auto-resets. A vectorised wrapper calls
+``reset(mask=done)`` after reading the terminal observations it needs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rebar_env.scenarios import Scenario
+from rebar_env.system import MEASUREMENT_MODELS, MultiAgentSystem
+
+__all__ = ["BatchedCore", "RewardConfig", "as_generator"]
+
+_POS = slice(0, 2)
+
+
+def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
+    """A ``numpy.random.Generator`` from a generator, an integer seed or ``None`` (fresh entropy).
+
+    :param rng: an existing generator (returned as is), a non-negative integer seed, or ``None``.
+    :raises ValueError: any other value.
+    """
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None:
+        return np.random.default_rng()
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
+        return np.random.default_rng(int(rng))
+    raise ValueError(
+        f"rng: expected a numpy Generator, a non-negative int seed or None, got {rng!r}"
+    )
+
+
+class RewardConfig:
+    """Reward weights, validated.
+
+    :param collision_penalty: subtracted on every step an agent is in a collision (``>= 0``).
+    :param control_cost: weight of ``|u|^2`` of the applied (clipped) control (``>= 0``).
+    :param progress_weight: weight of the decrease in distance to the goal (``>= 0``).
+    """
+
+    __slots__ = ("collision_penalty", "control_cost", "progress_weight")
+
+    def __init__(
+        self,
+        collision_penalty: float = 5.0,
+        control_cost: float = 0.01,
+        progress_weight: float = 1.0,
+    ) -> None:
+        for name, value in (
+            ("collision_penalty", collision_penalty),
+            ("control_cost", control_cost),
+            ("progress_weight", progress_weight),
+        ):
+            number = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
+            if not number or not np.isfinite(value) or value < 0:
+                raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        self.collision_penalty = float(collision_penalty)
+        self.control_cost = float(control_cost)
+        self.progress_weight = float(progress_weight)
+
+    def __repr__(self) -> str:
+        return (
+            f"RewardConfig(collision_penalty={self.collision_penalty}, "
+            f"control_cost={self.control_cost}, progress_weight={self.progress_weight})"
+        )
+
+
+class BatchedCore:
+    """``B`` copies of a scenario stepped together with exact linear dynamics.
+
+    :param scenario: the scenario (system description, starts, goals, episode length).
+    :param batch_size: number of independent environments ``B`` (``>= 1``).
+    :param max_steps: episode length before truncation; defaults to ``scenario.max_steps``.
+    :param terminate_on_collision: end an episode (``terminated``) on the first collision. By
+        default collisions are only reported and penalised; episodes terminate when every agent
+        is at its goal at the same step.
+    :param rewards: reward weights (a :class:`RewardConfig` or a dict of its arguments).
+    :param rng: generator or seed for starts and noise; :meth:`reset` can replace it.
+
+    After :meth:`reset` and every :meth:`step` the attributes listed in the module docstring
+    (``state``, ``measured``, ``goal_reached``, ``pair_collided``, ``collided``,
+    ``out_of_domain``, ``terminated``, ``truncated``, ``steps``, ``last_control``) hold the
+    current values. They are replaced (not mutated in place) on each step, so arrays a caller kept
+    from an earlier step stay valid.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        batch_size: int = 1,
+        *,
+        max_steps: int | None = None,
+        terminate_on_collision: bool = False,
+        rewards: RewardConfig | dict[str, float] | None = None,
+        rng: np.random.Generator | int | None = None,
+    ) -> None:
+        if not isinstance(scenario, Scenario):
+            raise ValueError(f"scenario: expected a Scenario, got {type(scenario).__name__}")
+        if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
+            raise ValueError(f"batch_size: need a whole number >= 1, got {batch_size!r}")
+        if max_steps is None:
+            max_steps = scenario.max_steps
+        if isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps: need a whole number >= 1, got {max_steps!r}")
+        if rewards is None:
+            rewards = RewardConfig()
+        elif isinstance(rewards, dict):
+            rewards = RewardConfig(**rewards)
+        elif not isinstance(rewards, RewardConfig):
+            raise ValueError(f"rewards: expected a RewardConfig or dict, got {rewards!r}")
+
+        self.scenario = scenario
+        self.system: MultiAgentSystem = scenario.system
+        self.batch_size = int(batch_size)
+        self.max_steps = int(max_steps)
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.reward_config = rewards
+        self.rng = as_generator(rng)
+
+        sys_ = self.system
+        n = sys_.n_agents
+        self.n_agents = n
+        self.obs_dim = sys_.joint_state_dim
+        self.shared = sys_.measurement == "shared"
+        assert sys_.measurement in MEASUREMENT_MODELS
+        self.n_measurements = 1 if self.shared else n
+        # Constants computed once.
+        self.goals = scenario.goals.copy()  # (N, 2)
+        self._goal_r2 = float(scenario.goal_radius) ** 2
+        self._pair_i, self._pair_j = sys_.pair_index
+        self.n_pairs = int(self._pair_i.shape[0])
+        incidence = np.zeros((self.n_pairs, n))
+        incidence[np.arange(self.n_pairs), self._pair_i] = 1.0
+        incidence[np.arange(self.n_pairs), self._pair_j] = 1.0
+        self._incidence = incidence  # (P, N): pair -> its two agents
+        self._homogeneous = bool(
+            np.all(sys_.A == sys_.A[0])
+            and np.all(sys_.B == sys_.B[0])
+            and np.all(sys_.c == sys_.c[0])
+        )
+        self._H_t = sys_.collision.H.T.copy()
+        self._d = sys_.collision.d.copy()
+        self._At = sys_.A[0].T.copy()
+        self._Bt = sys_.B[0].T.copy()
+        self._c = sys_.c.copy()
+        self._has_c = bool(np.any(sys_.c != 0))
+        self._eps = sys_.eps
+        self._has_noise = bool(np.any(sys_.eps > 0))
+        self._x_low, self._x_high = sys_.x_low, sys_.x_high
+        self._u_low, self._u_high = sys_.u_low, sys_.u_high
+
+        b = self.batch_size
+        self.state = np.zeros((b, n, 4))
+        self.measured = np.zeros((b, self.n_measurements, n, 4))
+        self.last_control = np.zeros((b, n, 2))
+        self.rewards = np.zeros((b, n))
+        self.goal_reached = np.zeros((b, n), dtype=bool)
+        self.pair_collided = np.zeros((b, self.n_pairs), dtype=bool)
+        self.collided = np.zeros((b, n), dtype=bool)
+        self.out_of_domain = np.zeros((b, n), dtype=bool)
+        self.terminated = np.zeros(b, dtype=bool)
+        self.truncated = np.zeros(b, dtype=bool)
+        self.steps = np.zeros(b, dtype=np.int64)
+        self._dist = np.zeros((b, n))
+        self._ready = False
+
+    # -- observation helpers ------------------------------------------------------------------
+    @property
+    def observations(self) -> NDArray[np.float32]:
+        """Each agent's observation ``(B, N, D)`` float32 (a fresh array).
+
+        With the shared model every agent of an environment sees the same row.
+        """
+        flat = self.measured.reshape(self.batch_size, self.n_measurements, self.obs_dim)
+        if self.shared:
+            out = np.empty((self.batch_size, self.n_agents, self.obs_dim), dtype=np.float32)
+            out[...] = flat  # broadcast over agents, cast once
+            return out
+        return flat.astype(np.float32)
+
+    @property
+    def shared_obs(self) -> NDArray[np.float32]:
+        """The shared measurement ``(B, D)`` float32 (shared model only; a fresh array).
+
+        :raises ValueError: with ``measurement="independent"``, where there is no single one.
+        """
+        if not self.shared:
+            raise ValueError("measurement: 'independent' has no single shared observation")
+        return self.measured.reshape(self.batch_size, self.obs_dim).astype(np.float32)
+
+    @property
+    def done(self) -> NDArray[np.bool_]:
+        """``terminated | truncated``, shape ``(B,)``."""
+        return self.terminated | self.truncated
+
+    # -- measurement --------------------------------------------------------------------------
+    def _measure(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``clip(x + e, X)`` with ``e`` uniform in the eps box: ``(b, M, N, 4)``."""
+        b = x.shape[0]
+        shape = (b, self.n_measurements, self.n_agents, 4)
+        if self._has_noise:
+            noise = self.rng.uniform(-1.0, 1.0, size=shape)
+            noise *= self._eps
+            noise += x[:, None]
+        else:
+            noise = np.broadcast_to(x[:, None], shape).copy()
+        np.minimum(noise, self._x_high, out=noise)  # == clip(., X): exact, cheaper than np.clip
+        np.maximum(noise, self._x_low, out=noise)
+        return noise
+
+    # -- episode control ----------------------------------------------------------------------
+    def reset(
+        self,
+        rng: np.random.Generator | int | None = None,
+        *,
+        mask: ArrayLike | None = None,
+        initial_state: ArrayLike | None = None,
+    ) -> NDArray[np.float32]:
+        """Start new episodes and return the observations ``(B, N, D)``.
+
+        :param rng: if given, a generator or seed that replaces :attr:`rng` (so
+            ``reset(seed)`` makes everything after it reproducible, noise included).
+        :param mask: ``(B,)`` bools; reset only these environments (the others keep their state,
+            flags and step count). Default: all.
+        :param initial_state: optional true joint states ``(N, 4)`` or ``(b, N, 4)`` for the
+            environments being reset, instead of sampling the scenario's starts.
+        :raises ValueError: bad mask or initial state shape / values.
+        """
+        if rng is not None:
+            self.rng = as_generator(rng)
+        b = self.batch_size
+        if mask is None:
+            idx = slice(None)
+            count = b
+        else:
+            m = np.asarray(mask)
+            if m.shape != (b,) or m.dtype != bool:
+                raise ValueError(f"mask: expected a bool array of shape ({b},), got {m.shape}")
+            idx = np.flatnonzero(m)
+            count = idx.shape[0]
+        if not self._ready and mask is not None and count < b:
+            raise ValueError("mask: the first reset must reset every environment")
+        if initial_state is None:
+            x0 = self.scenario.sample_initial_states(self.rng, batch=count)
+        else:
+            x0 = np.asarray(initial_state, dtype=np.float64)
+            try:
+                x0 = np.broadcast_to(x0, (count, self.n_agents, 4)).copy()
+            except ValueError:
+                raise ValueError(
+                    f"initial_state: expected shape ({self.n_agents}, 4) or "
+                    f"({count}, {self.n_agents}, 4), got {x0.shape}"
+                ) from None
+            if not np.all(np.isfinite(x0)):
+                raise ValueError("initial_state: contains NaN or infinite values")
+        # Replace (never mutate) the per-step arrays, so arrays handed out earlier stay valid.
+        state = self.state.copy()
+        state[idx] = x0
+        measured = self.measured.copy()
+        measured[idx] = self._measure(x0)
+        self.state, self.measured = state, measured
+        for name, fill in (
+            ("last_control", 0.0),
+            ("rewards", 0.0),
+            ("terminated", False),
+            ("truncated", False),
+            ("steps", 0),
+        ):
+            arr = getattr(self, name).copy()
+            arr[idx] = fill
+            setattr(self, name, arr)
+        self._dist = np.sqrt(self._update_flags(self.state))
+        self._ready = True
+        return self.observations
+
+    # -- the step -----------------------------------------------------------------------------
+    def next_state(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Exact ``A x + B u + c`` for states ``(b, N, 4)`` and clipped controls ``(b, N, 2)``.
+
+        Same maths as :meth:`MultiAgentSystem.step`, with a fast path when every agent has the
+        same dynamics.
+        """
+        if self._homogeneous:
+            nxt = x @ self._At
+            nxt += u @ self._Bt
+            if self._has_c:
+                nxt += self._c
+            return nxt
+        return self.system.step(x, u)
+
+    def step(
+        self, actions: ArrayLike
+    ) -> tuple[
+        NDArray[np.float32],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        dict[str, NDArray[Any]],
+    ]:
+        """Advance every environment one step.
+
+        :param actions: controls ``(B, N, 2)`` (a ``(N, 2)`` array is accepted when ``B == 1``);
+            values outside the control limits are clipped.
+        :return: ``(observations (B, N, D), rewards (B, N), terminated (B,), truncated (B,),
+            info)`` where ``info`` holds ``state``, ``goal_reached``, ``collided``,
+            ``pair_collided``, ``out_of_domain``, ``cost`` (``(B, N)`` float, 1.0 where the agent
+            is in a collision) and ``control`` (the clipped controls).
+        :raises ValueError: wrong shape, or NaN/inf in ``actions`` (naming env and agent).
+        :raises RuntimeError: :meth:`reset` was never called.
+
+        Environments that were already done are stepped too (their flags are recomputed); it
+        is up to the caller to reset them.
+        """
+        if not self._ready:
+            raise RuntimeError("step: call reset() before step()")
+        u = np.asarray(actions, dtype=np.float64)
+        want = (self.batch_size, self.n_agents, 2)
+        if u.shape != want:
+            if self.batch_size == 1 and u.shape == want[1:]:
+                u = u[None]
+            else:
+                raise ValueError(f"actions: expected shape {want}, got {u.shape}")
+        if not np.isfinite(u).all():
+            env, agent = np.argwhere(~np.isfinite(u).all(axis=-1))[0]
+            raise ValueError(
+                f"actions: NaN or infinite control for agent_{agent} (environment {env})"
+            )
+        u = np.minimum(u, self._u_high)  # == system.clip_control(u), without np.clip's overhead
+        np.maximum(u, self._u_low, out=u)
+        x = self.next_state(self.state, u)
+        self.state = x
+        self.last_control = u
+        self.measured = self._measure(x)
+        dist = np.sqrt(self._update_flags(x))
+        rc = self.reward_config
+        rew = self._dist - dist
+        if rc.progress_weight != 1.0:
+            rew *= rc.progress_weight
+        if rc.collision_penalty:
+            rew -= rc.collision_penalty * self.collided
+        if rc.control_cost:
+            rew -= rc.control_cost * np.einsum("bni,bni->bn", u, u)
+        self._dist = dist
+        self.rewards = rew
+        self.steps = self.steps + 1
+        term = self.goal_reached.all(axis=1)
+        if self.terminate_on_collision:
+            term |= self.pair_collided.any(axis=1)
+        self.terminated = term
+        self.truncated = (self.steps >= self.max_steps) & ~term
+        return self.observations, rew, self.terminated, self.truncated, self.info()
+
+    def info(self) -> dict[str, NDArray[Any]]:
+        """The current per-step arrays (see :meth:`step`)."""
+        return {
+            "state": self.state,
+            "goal_reached": self.goal_reached,
+            "collided": self.collided,
+            "pair_collided": self.pair_collided,
+            "out_of_domain": self.out_of_domain,
+            "cost": self.collided.astype(np.float64),
+            "control": self.last_control,
+        }
+
+    # -- flags --------------------------------------------------------------------------------
+    def in_collision(self, x: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Pairwise collision flags ``(b, P)`` for states ``(b, N, 4)``.
+
+        Bit-for-bit the same test as :meth:`MultiAgentSystem.in_collision` (relative position
+        ``p_j - p_i``, then ``H rel <= d``), computed with a gather and a per-facet AND instead of
+        fancy indexing and a short-axis reduction, which is several times faster at large N.
+        """
+        pos = x[..., _POS]
+        rel = pos.take(self._pair_j, axis=-2)
+        rel -= pos.take(self._pair_i, axis=-2)
+        le = (rel @ self._H_t) <= self._d
+        out = le[..., 0].copy()
+        for k in range(1, le.shape[-1]):
+            out &= le[..., k]
+        return out
+
+    def _update_flags(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Recompute goal / collision / domain flags; return squared goal distances (B, N)."""
+        d = x[..., _POS] - self.goals
+        d2 = np.einsum("bni,bni->bn", d, d)
+        self.goal_reached = d2 <= self._goal_r2
+        pc = self.in_collision(x)
+        self.pair_collided = pc
+        if self.n_pairs:
+            self.collided = (pc.astype(np.float64) @ self._incidence) > 0.0
+        self.out_of_domain = ~((x >= self._x_low) & (x <= self._x_high)).all(axis=-1)
+        return d2
+
+    def __repr__(self) -> str:
+        return (
+            f"BatchedCore(scenario={self.scenario.name!r}, batch_size={self.batch_size}, "
+            f"n_agents={self.n_agents}, measurement={self.system.measurement!r})"
+        )
