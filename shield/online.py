@@ -211,9 +211,24 @@ class OnlineChecker:
         return True
 
     # -- backends -----------------------------------------------------------------------------
-    def _intersects_exact(self, center: NDArray, steps: int) -> NDArray[np.bool_]:
+    def intersects_box(
+        self, center: ArrayLike, radius: ArrayLike, *, steps: int = 1
+    ) -> NDArray[np.bool_]:
+        """Whether boxes ``|Delta - center| <= radius`` meet the RBPOAs of steps ``1..steps``.
+
+        :param center: ``(B, P, 2)`` box centres in relative position, one per pair.
+        :param radius: ``(P, 2)`` (or broadcastable) half-widths.
+        :return: ``(B, P)``; the exact test, conservative by ``tol``.
+        """
+        c = np.asarray(center, dtype=np.float64)
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), c.shape[1:])
+        return self._intersects_exact(c, steps, r)
+
+    def _intersects_exact(
+        self, center: NDArray, steps: int, radius: NDArray | None = None
+    ) -> NDArray[np.bool_]:
         hits = np.zeros(center.shape[:2], dtype=bool)
-        r = self._radius
+        r = self._radius if radius is None else radius
         for s in range(steps):
             # Facet k separates when the box's max of c . Delta is below the offset.
             box_max = np.einsum("bpd,pkd->bpk", center, self._dirs[s]) + np.einsum(
