@@ -34,6 +34,8 @@ from training.io import write_json
 
 __all__ = [
     "FORMAT",
+    "ego_transform",
+    "fold_input_affine",
     "PolicySet",
     "load_policy",
     "load_policy_set",
@@ -371,3 +373,65 @@ def load_policy_set(
         nets.append(net)
         metas.append(meta)
     return PolicySet.for_system(nets, system, metadata=tuple(metas))
+
+
+def fold_input_affine(
+    net: ReLUNetwork, matrix: ArrayLike, offset: ArrayLike, source: str | None = None
+) -> ReLUNetwork:
+    """The network ``y -> net(matrix @ y + offset)``, with the affine map folded into layer 0.
+
+    Used to export policies trained on transformed inputs (standardised, ego-centric) as plain
+    ReLU networks of the joint state: ``W0' = W0 M``, ``b0' = b0 + W0 o``. Exact up to rounding.
+
+    :param net: the network on transformed inputs.
+    :param matrix: ``M``, shape ``(net.input_dim, D)``.
+    :param offset: ``o``, shape ``(net.input_dim,)``.
+    :param source: the new network's name (default: ``net.source``).
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    o = np.asarray(offset, dtype=np.float64).reshape(-1)
+    if m.ndim != 2 or m.shape[0] != net.input_dim or o.shape != (net.input_dim,):
+        raise ValueError(
+            f"fold_input_affine: need M ({net.input_dim}, D) and o ({net.input_dim},), got "
+            f"{m.shape} and {o.shape}"
+        )
+    w0, b0 = net.weights[0], net.biases[0]
+    return ReLUNetwork(
+        (w0 @ m, *net.weights[1:]),
+        (b0 + w0 @ o, *net.biases[1:]),
+        source=net.source if source is None else source,
+    )
+
+
+def ego_transform(goals: ArrayLike, agent: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The affine map ``z = M y + o`` from the joint state to agent ``agent``'s ego view.
+
+    ``z = [p_i - g_i, v_i, (p_j - p_i, v_j) for j != i in agent order]``: own position relative to
+    own goal, then every other agent relative to it. A network shared by all agents (parameter
+    sharing) sees this view, so it can tell the agents apart; composed with the map it is again a
+    plain ReLU network of the joint state (:func:`fold_input_affine`), which the verifier reads.
+
+    :param goals: goal positions ``(N, 2)``.
+    :param agent: the agent ``i``.
+    :return: ``M`` ``(4N, 4N)`` and ``o`` ``(4N,)``.
+    """
+    g = np.asarray(goals, dtype=np.float64)
+    n = g.shape[0]
+    if not 0 <= agent < n:
+        raise ValueError(f"agent: {agent} out of range for {n} agents")
+    d = 4 * n
+    m = np.zeros((d, d))
+    o = np.zeros(d)
+    eye2 = np.eye(2)
+    m[0:2, 4 * agent : 4 * agent + 2] = eye2
+    m[2:4, 4 * agent + 2 : 4 * agent + 4] = eye2
+    o[0:2] = -g[agent]
+    row = 4
+    for j in range(n):
+        if j == agent:
+            continue
+        m[row : row + 2, 4 * j : 4 * j + 2] = eye2
+        m[row : row + 2, 4 * agent : 4 * agent + 2] -= eye2
+        m[row + 2 : row + 4, 4 * j + 2 : 4 * j + 4] = eye2
+        row += 4
+    return m, o

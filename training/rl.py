@@ -1,0 +1,232 @@
+"""PPO (Stable-Baselines3) with a verifiable ReLU actor, parameter sharing over agents.
+
+The actor is SB3's ``MlpPolicy`` with ``activation_fn=ReLU``: its mean action is
+``action_net(policy_net(z))``, a ``Linear``/``ReLU`` network of the slot's ego-centric view
+``z = M_i y + o_i`` (see :mod:`training.vec_env`). :func:`export_actor` folds each agent's view
+into the first layer and writes one plain ReLU network of the joint state per agent, in the same
+format as behavior cloning, so :mod:`shield` verifies an RL policy exactly like a BC one (the
+exported network gives the deterministic action *before* clipping; U is applied by the system).
+
+:func:`warm_start_actor` copies a BC policy into the actor after construction (SB3 initialises
+its own weights when the model is built).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from rebar_env.scenarios import Scenario
+from shield.network import ReLUNetwork
+from training.io import write_json
+from training.policies import (
+    PolicySet,
+    ego_transform,
+    fold_input_affine,
+    module_to_network,
+    save_policy,
+)
+from training.seeding import seed_everything
+from training.vec_env import make_vec_env
+
+__all__ = ["RLConfig", "actor_network", "export_actor", "make_ppo", "train_rl", "warm_start_actor"]
+
+
+@dataclass
+class RLConfig:
+    """PPO hyper-parameters (SB3 names where they exist)."""
+
+    total_timesteps: int = 200_000
+    """Environment steps summed over all slots."""
+    n_envs: int = 16
+    """Batched environments; SB3 sees ``n_envs * N`` slots."""
+    pi: list[int] = field(default_factory=lambda: [20, 20])
+    """Hidden sizes of the actor (ReLU)."""
+    vf: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden sizes of the critic (ReLU)."""
+    n_steps: int = 128
+    """Rollout length per slot between updates."""
+    batch_size: int = 256
+    """PPO minibatch size."""
+    n_epochs: int = 10
+    """PPO epochs per update."""
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    log_std_init: float = -0.5
+    """Initial log standard deviation of the Gaussian actor."""
+    seed: int = 0
+    """Seed for torch, numpy and the environments."""
+    ego: bool = True
+    """Ego-centric observations (needed for parameter sharing under a shared measurement)."""
+    device: str = "cpu"
+    """torch device."""
+    progress: bool = True
+    """SB3's progress bar (tqdm/rich)."""
+
+
+def make_ppo(scenario: Scenario, config: RLConfig) -> Any:
+    """A PPO model with ReLU actor and critic on :func:`training.vec_env.make_vec_env`.
+
+    :param scenario: the scenario.
+    :param config: hyper-parameters.
+    """
+    from stable_baselines3 import PPO
+
+    seed_everything(config.seed)
+    env = make_vec_env(scenario, config.n_envs, seed=config.seed, ego=config.ego)
+    policy_kwargs = dict(
+        activation_fn=nn.ReLU,
+        net_arch=dict(pi=list(config.pi), vf=list(config.vf)),
+        log_std_init=config.log_std_init,
+    )
+    return PPO(
+        "MlpPolicy",
+        env,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        learning_rate=config.learning_rate,
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        ent_coef=config.ent_coef,
+        policy_kwargs=policy_kwargs,
+        seed=config.seed,
+        device=config.device,
+        verbose=0,
+    )
+
+
+def actor_network(model: Any) -> ReLUNetwork:
+    """The actor's mean network ``action_net(policy_net(z))`` as a :class:`ReLUNetwork` of ``z``.
+
+    :param model: an SB3 PPO (or A2C) model with an ``MlpPolicy``.
+    :raises ValueError: non-ReLU activations or a non-flatten features extractor.
+    """
+    policy = model.policy
+    extractor = type(policy.pi_features_extractor).__name__
+    if extractor != "FlattenExtractor":
+        raise ValueError(f"actor: features extractor {extractor} cannot be exported")
+    seq = nn.Sequential(*policy.mlp_extractor.policy_net, policy.action_net)
+    return module_to_network(seq, source="sb3-actor")
+
+
+def _view_maps(scenario: Scenario, ego: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+    d = scenario.system.joint_state_dim
+    if ego:
+        return [ego_transform(scenario.goals, i) for i in range(scenario.n_agents)]
+    return [(np.eye(d), np.zeros(d)) for _ in range(scenario.n_agents)]
+
+
+def export_actor(
+    model: Any,
+    scenario: Scenario,
+    out_dir: str | os.PathLike | None = None,
+    ego: bool = True,
+    **metadata: Any,
+) -> PolicySet:
+    """Per-agent ReLU networks of the joint state from a parameter-shared actor.
+
+    :param model: the trained PPO model.
+    :param scenario: its scenario.
+    :param out_dir: if given, write ``agent_<i>.npz`` + ``.json`` there.
+    :param ego: whether the model was trained on ego-centric views.
+    :param metadata: more JSON fields.
+    """
+    shared = actor_network(model)
+    nets = []
+    for i, (m, o) in enumerate(_view_maps(scenario, ego)):
+        net = fold_input_affine(shared, m, o, source=f"sb3-actor->agent_{i}")
+        nets.append(net)
+        if out_dir is not None:
+            save_policy(
+                net,
+                Path(out_dir) / f"agent_{i}.npz",
+                scenario=scenario.name,
+                agent=i,
+                trainer="ppo",
+                ego=ego,
+                system_hash=scenario.system.content_hash(),
+                **metadata,
+            )
+    return PolicySet.for_system(nets, scenario.system)
+
+
+def warm_start_actor(model: Any, policies: PolicySet, scenario: Scenario, agent: int = 0) -> None:
+    """Copy agent ``agent``'s BC network into the shared actor (in the actor's input coordinates).
+
+    :param model: a freshly built PPO model.
+    :param policies: the BC policies (the actor's hidden sizes must match).
+    :param scenario: the scenario.
+    :param agent: whose network seeds the shared actor.
+    :raises ValueError: architecture mismatch.
+    """
+    m, o = _view_maps(scenario, model.get_env().get_attr("ego")[0])[agent]
+    inv = np.linalg.inv(m)
+    net = fold_input_affine(policies.networks[agent], inv, -inv @ o)
+    linears = [x for x in model.policy.mlp_extractor.policy_net if isinstance(x, nn.Linear)]
+    linears.append(model.policy.action_net)
+    sizes = [lin.out_features for lin in linears[:-1]]
+    if sizes != net.hidden_sizes:
+        raise ValueError(
+            f"warm start: BC policy has hidden sizes {net.hidden_sizes}, the actor has {sizes}"
+        )
+    with torch.no_grad():
+        for lin, w, b in zip(linears, net.weights, net.biases, strict=True):
+            lin.weight.copy_(torch.as_tensor(w, dtype=lin.weight.dtype))
+            lin.bias.copy_(torch.as_tensor(b, dtype=lin.bias.dtype))
+
+
+def train_rl(
+    scenario: Scenario,
+    config: RLConfig | None = None,
+    out_dir: str | os.PathLike | None = None,
+    init: PolicySet | None = None,
+) -> tuple[Any, PolicySet, dict[str, Any]]:
+    """Train PPO and export the actor.
+
+    :param scenario: the scenario.
+    :param config: hyper-parameters.
+    :param out_dir: where the exported policies, ``model.zip`` and ``summary.json`` go.
+    :param init: optional BC policies to warm-start the actor.
+    :return: the model, the exported policy set and the summary.
+    """
+    config = config or RLConfig()
+    torch.set_num_threads(1)
+    model = make_ppo(scenario, config)
+    if init is not None:
+        warm_start_actor(model, init, scenario)
+    start = time.perf_counter()
+    model.learn(total_timesteps=config.total_timesteps, progress_bar=config.progress)
+    wall = time.perf_counter() - start
+    ep = list(model.ep_info_buffer)
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "trainer": "ppo",
+        "total_timesteps": int(model.num_timesteps),
+        "wall_time_s": wall,
+        "recent_episode_return": float(np.mean([e["r"] for e in ep])) if ep else None,
+        "recent_episode_length": float(np.mean([e["l"] for e in ep])) if ep else None,
+        "warm_start": init is not None,
+        "config": asdict(config),
+    }
+    policies = export_actor(model, scenario, out_dir, ego=config.ego)
+    if out_dir is not None:
+        out = Path(out_dir)
+        model.save(out / "model.zip")
+        summary["policies"] = str(out)
+        summary["sha256"] = policies.sha256()
+        write_json(out / "summary.json", summary)
+    return model, policies, summary
