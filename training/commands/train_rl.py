@@ -1,0 +1,74 @@
+"""``rebar train-rl``: PPO (SB3) with a ReLU actor, exported in the verifier's format."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from training.commands._util import add_common, int_list, scenario_of, table, write_summary
+from training.policies import load_policy_set
+from training.rl import RLConfig, train_rl
+from training.rollout import evaluate
+
+NAME = "train-rl"
+HELP = "train a parameter-shared PPO policy with a verifiable ReLU actor"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``rebar train-rl``."""
+    add_common(parser, default_scenario="crossing")
+    d = RLConfig()
+    parser.add_argument(
+        "--out", default=None, help="output directory (default: runs/ppo-<scenario>)"
+    )
+    parser.add_argument("--timesteps", type=int, default=d.total_timesteps, help="total steps")
+    parser.add_argument("--n-envs", type=int, default=d.n_envs, help="batched environments")
+    parser.add_argument("--n-steps", type=int, default=d.n_steps, help="rollout length per slot")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help="PPO minibatch")
+    parser.add_argument("--lr", type=float, default=d.learning_rate, help="learning rate")
+    parser.add_argument("--pi", type=int_list, default=d.pi, help="actor hidden sizes (20,20)")
+    parser.add_argument("--vf", type=int_list, default=d.vf, help="critic hidden sizes (64,64)")
+    parser.add_argument("--init", default=None, help="warm-start the actor from a BC directory")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=100, help="evaluation episodes after training"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, export, evaluate, print a table and write ``summary.json``."""
+    scenario = scenario_of(args)
+    out = Path(args.out or f"runs/ppo-{scenario.name}")
+    init = load_policy_set(args.init, scenario.system) if args.init else None
+    config = RLConfig(
+        total_timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        pi=args.pi,
+        vf=args.vf,
+        seed=args.seed,
+        progress=args.progress,
+    )
+    _, policies, summary = train_rl(scenario, config, out, init=init)
+    if args.eval_episodes > 0:
+        summary["evaluation"] = evaluate(
+            scenario,
+            load_policy_set(out, scenario.system),
+            args.eval_episodes,
+            seed=args.seed + 1,
+            progress=args.progress,
+        )
+    write_summary(str(out / "summary.json"), summary)
+    rows = [
+        ("scenario", scenario.name),
+        ("timesteps", summary["total_timesteps"]),
+        ("recent episode return", summary["recent_episode_return"]),
+        ("wall time (s)", summary["wall_time_s"]),
+        ("policies", str(out)),
+    ]
+    ev = summary.get("evaluation")
+    if ev:
+        rows += [(k, ev[k]) for k in ("goal_reach_rate", "collision_rate", "mean_return")]
+    print(table(rows, "rebar train-rl"))
+    return 0
