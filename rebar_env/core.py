@@ -160,7 +160,7 @@ class BatchedCore:
         self.n_measurements = 1 if self.shared else n
         # Constants computed once.
         self.goals = scenario.goals.copy()  # (N, 2)
-        self._goal_r2 = float(scenario.goal_radius) ** 2
+        self._goal_radius = float(scenario.goal_radius)
         self._pair_i, self._pair_j = sys_.pair_index
         self.n_pairs = int(self._pair_i.shape[0])
         incidence = np.zeros((self.n_pairs, n))
@@ -303,7 +303,7 @@ class BatchedCore:
             arr = getattr(self, name).copy()
             arr[idx] = fill
             setattr(self, name, arr)
-        self._dist = np.sqrt(self._update_flags(self.state))
+        self._dist = self._update_flags(self.state)
         self._ready = True
         return self.observations
 
@@ -365,7 +365,7 @@ class BatchedCore:
         self.state = x
         self.last_control = u
         self.measured = self._measure(x)
-        dist = np.sqrt(self._update_flags(x))
+        dist = self._update_flags(x)
         rc = self.reward_config
         rew = self._dist - dist
         if rc.progress_weight != 1.0:
@@ -414,16 +414,16 @@ class BatchedCore:
         return out
 
     def _update_flags(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Recompute goal / collision / domain flags; return squared goal distances (B, N)."""
+        """Recompute goal / collision / domain flags; return the goal distances (B, N)."""
         d = x[..., _POS] - self.goals
-        d2 = np.einsum("bni,bni->bn", d, d)
-        self.goal_reached = d2 <= self._goal_r2
+        dist = np.hypot(d[..., 0], d[..., 1])  # no overflow for agents far away
+        self.goal_reached = dist <= self._goal_radius
         pc = self.in_collision(x)
         self.pair_collided = pc
         if self.n_pairs:
             self.collided = (pc.astype(np.float64) @ self._incidence) > 0.0
         self.out_of_domain = ~((x >= self._x_low) & (x <= self._x_high)).all(axis=-1)
-        return d2
+        return dist
 
     def __repr__(self) -> str:
         return (

@@ -37,6 +37,7 @@ __all__ = [
     "resolve_scenario",
 ]
 
+
 def resolve_scenario(
     scenario: str | Scenario, measurement: str | None = None, **overrides: Any
 ) -> Scenario:
@@ -265,7 +266,9 @@ class RebarParallelEnv(ParallelEnv):
             self.render()
         return observations, infos
 
-    def step(self, actions: dict[str, Any]) -> tuple[
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
         dict[str, NDArray[np.float32]],
         dict[str, float],
         dict[str, bool],

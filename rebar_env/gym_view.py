@@ -123,9 +123,7 @@ class RebarGymEnv(gymnasium.Env):
             self.render()
         return self.core.shared_obs[0], self._info()
 
-    def step(
-        self, action: Any
-    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """Apply the joint control ``(2 N,)``."""
         try:
             u = np.asarray(action, dtype=np.float64)

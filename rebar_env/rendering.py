@@ -272,9 +272,7 @@ class Renderer:
         for overlay in self.overlays:
             overlay(canvas)
         if step is not None:
-            canvas.text(
-                (self.scenario.view[0] + 0.2, self.scenario.view[3] - 0.1), f"step {step}"
-            )
+            canvas.text((self.scenario.view[0] + 0.2, self.scenario.view[3] - 0.1), f"step {step}")
         if self.render_mode == "human":
             self._window.blit(surface, (0, 0))
             pygame.event.pump()

@@ -1,0 +1,6 @@
+"""Shared fixtures of the environment tests: headless pygame."""
+
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
