@@ -163,17 +163,18 @@ class BatchedCore:
         self._goal_radius = float(scenario.goal_radius)
         self._pair_i, self._pair_j = sys_.pair_index
         self.n_pairs = int(self._pair_i.shape[0])
-        incidence = np.zeros((self.n_pairs, n))
-        incidence[np.arange(self.n_pairs), self._pair_i] = 1.0
-        incidence[np.arange(self.n_pairs), self._pair_j] = 1.0
-        self._incidence = incidence  # (P, N): pair -> its two agents
+        # Per-agent collision flags by segmented ORs over the pair list: pairs are sorted by i,
+        # and ``_by_j`` reorders them by j; ``_*_starts`` are the segment starts.
+        self._by_j = np.argsort(self._pair_j, kind="stable")
+        self._i_agents, self._i_starts = np.unique(self._pair_i, return_index=True)
+        self._j_agents, self._j_starts = np.unique(self._pair_j[self._by_j], return_index=True)
         self._homogeneous = bool(
             np.all(sys_.A == sys_.A[0])
             and np.all(sys_.B == sys_.B[0])
             and np.all(sys_.c == sys_.c[0])
         )
-        self._H_t = sys_.collision.H.T.copy()
-        self._d = sys_.collision.d.copy()
+        self._H = [(float(h0), float(h1)) for h0, h1 in sys_.collision.H]
+        self._d = [float(v) for v in sys_.collision.d]
         self._At = sys_.A[0].T.copy()
         self._Bt = sys_.B[0].T.copy()
         self._c = sys_.c.copy()
@@ -400,17 +401,37 @@ class BatchedCore:
     def in_collision(self, x: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Pairwise collision flags ``(b, P)`` for states ``(b, N, 4)``.
 
-        Bit-for-bit the same test as :meth:`MultiAgentSystem.in_collision` (relative position
-        ``p_j - p_i``, then ``H rel <= d``), computed with a gather and a per-facet AND instead of
-        fancy indexing and a short-axis reduction, which is several times faster at large N.
+        The test of :meth:`MultiAgentSystem.in_collision`: relative position ``rel = p_j - p_i``
+        in the collision polygon, ``H rel <= d`` for every facet. It is computed facet by facet
+        with elementwise products (``h0 * rel_x + h1 * rel_y``, no BLAS, so no thread contention
+        and no fused multiply-add) and a running AND; this is several times faster at large N than
+        a matrix product and a short-axis reduction. For axis-aligned facets (boxes) the result is
+        exact; otherwise it can differ from a BLAS product only within an ulp of the boundary.
         """
         pos = x[..., _POS]
         rel = pos.take(self._pair_j, axis=-2)
         rel -= pos.take(self._pair_i, axis=-2)
-        le = (rel @ self._H_t) <= self._d
-        out = le[..., 0].copy()
-        for k in range(1, le.shape[-1]):
-            out &= le[..., k]
+        rx, ry = rel[..., 0], rel[..., 1]
+        out: NDArray[np.bool_] | None = None
+        tmp = tmp2 = None
+        for (h0, h1), dk in zip(self._H, self._d, strict=True):
+            # Axis-aligned facets need no arithmetic: +-r <= d  <=>  r <= d / r >= -d (exact).
+            if h1 == 0.0 and abs(h0) == 1.0:
+                le = rx <= dk if h0 > 0 else rx >= -dk
+            elif h0 == 0.0 and abs(h1) == 1.0:
+                le = ry <= dk if h1 > 0 else ry >= -dk
+            else:
+                if tmp is None:
+                    tmp, tmp2 = np.empty(rx.shape), np.empty(rx.shape)
+                np.multiply(rx, h0, out=tmp)
+                np.multiply(ry, h1, out=tmp2)
+                tmp += tmp2
+                le = tmp <= dk
+            if out is None:
+                out = le
+            else:
+                out &= le
+        assert out is not None
         return out
 
     def _update_flags(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -421,7 +442,12 @@ class BatchedCore:
         pc = self.in_collision(x)
         self.pair_collided = pc
         if self.n_pairs:
-            self.collided = (pc.astype(np.float64) @ self._incidence) > 0.0
+            col = np.zeros((x.shape[0], self.n_agents), dtype=bool)
+            col[:, self._i_agents] = np.logical_or.reduceat(pc, self._i_starts, axis=1)
+            col[:, self._j_agents] |= np.logical_or.reduceat(
+                pc[:, self._by_j], self._j_starts, axis=1
+            )
+            self.collided = col
         self.out_of_domain = ~((x >= self._x_low) & (x <= self._x_high)).all(axis=-1)
         return dist
 

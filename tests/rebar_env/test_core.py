@@ -117,6 +117,15 @@ def test_collision_flags_equal_system_in_collision():
         np.testing.assert_array_equal(core.collided, per_agent)
 
 
+def test_general_collision_polygon_matches_system_in_collision():
+    tri = Polygon.from_vertices([[-0.7, -0.4], [0.9, -0.2], [0.1, 0.8]])
+    core = _core("circle-swap", batch=128, n_agents=10, collision=tri)
+    x = np.random.default_rng(4).uniform(-2.0, 2.0, size=(128, 10, 4))
+    flags = core.in_collision(x)
+    np.testing.assert_array_equal(flags, core.system.in_collision(x))
+    assert 0 < flags.mean() < 1
+
+
 def test_noise_is_bounded_by_eps_and_clipped_to_the_domain():
     eps = np.array([0.5, 0.5, 0.2, 0.2])
     core = _core("rvo-pair-si", batch=256, eps=eps)
