@@ -115,7 +115,10 @@ class BatchedCore:
     (``state``, ``measured``, ``goal_reached``, ``pair_collided``, ``collided``,
     ``out_of_domain``, ``terminated``, ``truncated``, ``steps``, ``last_control``) hold the
     current values. They are replaced (not mutated in place) on each step, so arrays a caller kept
-    from an earlier step stay valid.
+    from an earlier step stay valid; treat them as read-only (copy before modifying).
+
+    For speed at large ``N`` with the shared model, feed policies :attr:`shared_obs` ``(B, D)``
+    rather than :attr:`observations` ``(B, N, D)`` (which repeats it ``N`` times).
     """
 
     def __init__(
