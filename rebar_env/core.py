@@ -363,6 +363,18 @@ class BatchedCore:
             raise ValueError(
                 f"actions: NaN or infinite control for agent_{agent} (environment {env})"
             )
+        return self._advance(u)
+
+    def _advance(
+        self, u: NDArray[np.float64]
+    ) -> tuple[
+        NDArray[np.float32],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        dict[str, NDArray[Any]],
+    ]:
+        """:meth:`step` without input checks: ``u`` is a finite float64 ``(B, N, 2)`` array."""
         u = np.minimum(u, self._u_high)  # == system.clip_control(u), without np.clip's overhead
         np.maximum(u, self._u_low, out=u)
         x = self.next_state(self.state, u)

@@ -309,7 +309,7 @@ class RebarParallelEnv(ParallelEnv):
                 f"actions[{self.possible_agents[bad]!r}]: NaN or infinite control "
                 f"{buf[0, bad].tolist()}"
             )
-        obs, rew, term, trunc, _ = self.core.step(buf)
+        obs, rew, term, trunc, _ = self.core._advance(buf)  # buf was validated above
         agents = self.agents
         observations = dict(zip(agents, obs[0], strict=True))
         rewards = dict(zip(agents, rew[0].tolist(), strict=True))
