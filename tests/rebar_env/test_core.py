@@ -274,3 +274,5 @@ def test_bad_construction():
         BatchedCore("rvo-pair-si")
     with pytest.raises(RuntimeError, match="reset"):
         BatchedCore(sc).step(np.zeros((1, 2, 2)))
+    with pytest.raises(ValueError, match="first reset"):
+        BatchedCore(sc, 2).reset(mask=np.array([True, False]))

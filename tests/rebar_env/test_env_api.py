@@ -173,6 +173,12 @@ def test_bad_options(kwargs, match):
         parallel_env(**kwargs)
 
 
+def test_bad_initial_state_option():
+    env = parallel_env("rvo-pair-si")
+    with pytest.raises(ValueError, match="initial_state"):
+        env.reset(options={"initial_state": np.zeros((3, 4))})
+
+
 def test_scenario_instance_and_measurement_option():
     sc = make_scenario("crossing", n_agents=3)
     env = parallel_env(sc, measurement="independent")
