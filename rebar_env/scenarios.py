@@ -119,7 +119,23 @@ def _rvo_pair(dynamics: str, **kw: Any) -> Scenario:
     )
 
 
+def _field_positions(starts: NDArray[np.float64], steps: int) -> NDArray[np.float64]:
+    """Noise-free single-integrator rollout of the vector-field expert: where it takes agents."""
+    from rebar_env.experts.vector_field import vector_field  # lazy: experts import this module
+
+    p = np.array(starts, dtype=np.float64)
+    for _ in range(int(steps)):
+        p = p + vector_field(p)
+    return p
+
+
 def _vector_field(n_agents: int = 10, **kw: Any) -> Scenario:
+    # The field steers every agent around the obstacle and fans it out by ~4-7 in |y|, so a single
+    # column at x = -8 (y spacing 1.33 < collision box 1 + noise) collides at the start and leaves
+    # the domain. Two columns (x = -9 and x = -6), y spacing 2, offset by 1 between columns, keep
+    # the noise-free field collision-free and inside [-10, 10]^2 for 12 steps (the front column
+    # has passed the obstacle, the back one is beside it). Goals are where the noise-free field
+    # takes each agent in max_steps (the field has no goal of its own).
     system = MultiAgentSystem.homogeneous(
         n_agents,
         single_integrator(),
@@ -131,18 +147,25 @@ def _vector_field(n_agents: int = 10, **kw: Any) -> Scenario:
         collision=kw.pop("collision", 1.0),
         measurement=kw.pop("measurement", "shared"),
     )
-    ys = np.linspace(-6.0, 6.0, n_agents)
-    starts = np.stack([np.full(n_agents, -8.0), ys], axis=1)
-    goals = np.stack([np.full(n_agents, 8.0), ys], axis=1)
+    n_a = (n_agents + 1) // 2
+    n_b = n_agents - n_a
+    ya = (np.arange(n_a) - (n_a - 1) / 2.0) * 2.0 - 0.5
+    yb = (np.arange(n_b) - (n_b - 1) / 2.0) * 2.0 + 0.5
+    starts = np.concatenate(
+        [np.stack([np.full(n_a, -9.0), ya], 1), np.stack([np.full(n_b, -6.0), yb], 1)]
+    )
+    order = np.argsort(starts[:, 1], kind="stable")  # agents numbered bottom to top
+    starts = starts[order]
+    max_steps = int(kw.pop("max_steps", 12))
     return Scenario(
         name="vector-field-10" if n_agents == 10 else f"vector-field-{n_agents}",
         system=system,
         start_positions=starts,
         start_jitter=kw.pop("start_jitter", 0.3),
-        goals=goals,
+        goals=kw.pop("goals", _field_positions(starts, max_steps)),
         goal_radius=kw.pop("goal_radius", 1.0),
         expert="vector_field",
-        max_steps=kw.pop("max_steps", 30),
+        max_steps=max_steps,
         view=(-10.5, 10.5, -10.5, 10.5),
         obstacle=(0.0, 0.0),
         **kw,
@@ -150,6 +173,10 @@ def _vector_field(n_agents: int = 10, **kw: Any) -> Scenario:
 
 
 def _static_obstacle(**kw: Any) -> Scenario:
+    # Agent 0 follows the field from (-8, 1) around the static agent 1 at the origin. The field
+    # never returns to y = 0 (it reaches x = 8 at y ~ 7.6 after 19 steps) and a start jitter of 1
+    # would flip the side it passes on, so the goal is the noise-free endpoint, the jitter 0.3,
+    # and the episode ends before the agent leaves [-10, 10]^2.
     system = MultiAgentSystem.homogeneous(
         2,
         single_integrator(),
@@ -161,15 +188,18 @@ def _static_obstacle(**kw: Any) -> Scenario:
         collision=kw.pop("collision", 1.0),
         measurement=kw.pop("measurement", "shared"),
     )
+    starts = np.array([[-8.0, 1.0], [0.0, 0.0]])
+    max_steps = int(kw.pop("max_steps", 19))
+    goals = _field_positions(starts[:1], max_steps)
     return Scenario(
         name="static-obstacle",
         system=system,
-        start_positions=np.array([[-8.0, 0.5], [0.0, 0.0]]),
-        start_jitter=kw.pop("start_jitter", 1.0),
-        goals=np.array([[8.0, 0.0], [0.0, 0.0]]),
+        start_positions=starts,
+        start_jitter=kw.pop("start_jitter", 0.3),
+        goals=kw.pop("goals", np.concatenate([goals, starts[1:]])),
         goal_radius=kw.pop("goal_radius", 1.0),
         expert="vector_field",
-        max_steps=kw.pop("max_steps", 30),
+        max_steps=max_steps,
         view=(-10.5, 10.5, -10.5, 10.5),
         obstacle=(0.0, 0.0),
         static_agents=(1,),
