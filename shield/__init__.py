@@ -1,0 +1,33 @@
+"""The proof side of rebar-env: policies as ReLU networks, the ReBAR verifier and certificates.
+
+Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interval and LP bounds),
+:mod:`shield.milp` (the pair MILP), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
+:mod:`shield.certificate` (the certificate file), :mod:`shield.rbpua` (sampled under-approximations)
+and :mod:`shield.plot` (figures). The online check and the shield wrapper add their own exports.
+"""
+
+from shield.certificate import (
+    Certificate,
+    build_certificate,
+    check_policies,
+    load_certificate,
+    write_certificate,
+)
+from shield.network import ReLUNetwork, load_network, save_network
+from shield.rebar import PairResult, StepResult, VerificationError, verify_pair, verify_system
+
+__all__ = [
+    "Certificate",
+    "PairResult",
+    "ReLUNetwork",
+    "StepResult",
+    "VerificationError",
+    "build_certificate",
+    "check_policies",
+    "load_certificate",
+    "load_network",
+    "save_network",
+    "verify_pair",
+    "verify_system",
+    "write_certificate",
+]

@@ -1,0 +1,421 @@
+"""ReBAR: relative backprojection set over-approximations (RBPOAs) of agent pairs, by MILP.
+
+For agents ``i < j`` and unit directions ``c_k``, the one-step RBPOA is
+
+    { Δ : c_k . Δ >= offset_k for all k },   offset_k = min c_k . (p_j - p_i)
+
+over every true joint state in X whose closed-loop next relative position lies in the collision
+set (see :mod:`shield.milp` for the model). The ``tau``-step RBPOAs use the previous step's RBPOA
+as the target in place of the collision set (the paper's recursion; step 0's target is the
+collision set). A pair is *verified safe* (the paper's Lemma 1) when its one-step RBPOA lies inside
+the collision set.
+
+Soundness. Each offset is HiGHS's MIP *dual bound* (never the incumbent), lowered by
+:func:`offset_margin`. A solve stopped by the time limit keeps its dual bound at that moment (sound,
+looser; status ``"time_limit"``); a dual bound of ``-inf`` is stored as ``None`` (no constraint in
+that direction: the set is unbounded and the pair is not verified). An infeasible MILP means the
+backprojection set is empty (``empty=True``; the offsets then carry no information: ``None``).
+Any other HiGHS status raises :class:`VerificationError`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import highspy
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rebar_env.geometry import Polygon
+from rebar_env.system import MultiAgentSystem
+from shield.milp import PairModel, interval_pair_bounds, new_highs, tighten_bounds
+from shield.network import ReLUNetwork
+
+__all__ = [
+    "PairResult",
+    "StepResult",
+    "VerificationError",
+    "offset_margin",
+    "polygon_from_offsets",
+    "step_verified_safe",
+    "verify_pair",
+    "verify_system",
+]
+
+MIP_REL_GAP = 1e-6
+MIP_ABS_GAP = 1e-7
+STATUS_OPTIMAL = "optimal"
+STATUS_TIME_LIMIT = "time_limit"
+STATUS_INFEASIBLE = "infeasible"
+STATUSES = (STATUS_OPTIMAL, STATUS_TIME_LIMIT, STATUS_INFEASIBLE)
+
+
+class VerificationError(RuntimeError):
+    """HiGHS ended a MILP in a state that gives no sound answer (error, unknown, unbounded...)."""
+
+
+def offset_margin(bound: float) -> float:
+    """The amount subtracted from a MIP dual bound before it is reported as an offset.
+
+    HiGHS accepts a point as feasible when every row is violated by at most the primal feasibility
+    tolerance (1e-7, and 1e-6 for the MIP feasibility tolerance on integrality), so the LP bounds
+    it proves hold for a slightly enlarged feasible set. Moving a feasible point of the true model
+    by ``t`` per row changes the objective ``c . (p_j - p_i)`` (``|c| = 1``) by at most about ``t``
+    times the largest coefficient norm of the rows that fix the positions (the dynamics rows have
+    coefficients of order 1-10 in our models). ``1e-6 (1 + |bound|)`` covers this with a factor of
+    ~10 to spare and stays three orders of magnitude below the 1e-3 the offsets are reported to.
+
+    :param bound: the dual bound.
+    """
+    return 1e-6 * (1.0 + abs(bound))
+
+
+def polygon_from_offsets(directions: ArrayLike, offsets: Sequence[float | None]) -> Polygon | None:
+    """The polygon ``{Δ : c_k . Δ >= offset_k}``, or ``None`` if it is unbounded or degenerate.
+
+    :param directions: ``(K, 2)`` directions.
+    :param offsets: ``K`` offsets; ``None`` is no constraint in that direction.
+    """
+    C = np.asarray(directions, dtype=np.float64)
+    keep = np.array([o is not None for o in offsets], dtype=bool)
+    if keep.sum() < 3:
+        return None
+    o = np.array([o for o in offsets if o is not None], dtype=np.float64)
+    try:
+        return Polygon(-C[keep], -o)
+    except ValueError:
+        return None
+
+
+def step_verified_safe(
+    collision: Polygon, directions: ArrayLike, offsets: Sequence[float | None], empty: bool
+) -> bool:
+    """Whether an RBPOA lies inside the collision set (exact polygon containment).
+
+    An empty backprojection set is trivially safe; an unbounded (or degenerate) one is not.
+    """
+    if empty:
+        return True
+    poly = polygon_from_offsets(directions, offsets)
+    return poly is not None and collision.contains_polygon(poly)
+
+
+@dataclass
+class StepResult:
+    """The RBPOA of one step (step 0 = one-step backprojection of the collision set).
+
+    :param directions: ``(K, 2)`` directions ``c_k``.
+    :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
+    :param empty: the backprojection set is empty (every MILP infeasible).
+    :param status: per direction: ``"optimal"``, ``"time_limit"`` or ``"infeasible"``.
+    :param verified_safe: the RBPOA lies inside the collision set.
+    :param binaries: binaries of the MILP (after OBBT); ``binaries_interval`` before OBBT.
+    :param seconds: wall time per phase (``build``, ``obbt``, ``milp`` per direction).
+    :param witnesses: per direction, the best state found ``(s, [y, ...])``: a true joint state
+        ``s`` (shape ``(N, 4)``) and its measurement(s) that reach the target, i.e. a worst case
+        for that facet (``y = clip(s + e, X)`` with ``e = y - s``); ``None`` if none was found.
+        Not written to certificates.
+    """
+
+    directions: NDArray[np.float64]
+    offsets: list[float | None]
+    empty: bool
+    status: list[str]
+    verified_safe: bool
+    binaries: int = 0
+    binaries_interval: int = 0
+    obbt_lps: int = 0
+    seconds_build: float = 0.0
+    seconds_obbt: float = 0.0
+    seconds_milp: list[float] = field(default_factory=list)
+    nodes: list[int] = field(default_factory=list)
+    witnesses: list[tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None] = field(
+        default_factory=list
+    )
+
+    @property
+    def polygon(self) -> Polygon | None:
+        """The RBPOA as a :class:`Polygon` (``None`` if empty, unbounded or degenerate)."""
+        if self.empty:
+            return None
+        return polygon_from_offsets(self.directions, self.offsets)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form used in certificates."""
+        return {
+            "directions": np.asarray(self.directions).tolist(),
+            "offsets": [None if o is None else float(o) for o in self.offsets],
+            "empty": bool(self.empty),
+            "status": list(self.status),
+            "verified_safe": bool(self.verified_safe),
+            "profile": {
+                "binaries": int(self.binaries),
+                "binaries_interval": int(self.binaries_interval),
+                "obbt_lps": int(self.obbt_lps),
+                "seconds_build": float(self.seconds_build),
+                "seconds_obbt": float(self.seconds_obbt),
+                "seconds_milp": [float(t) for t in self.seconds_milp],
+                "nodes": [int(n) for n in self.nodes],
+            },
+        }
+
+
+@dataclass
+class PairResult:
+    """All steps of one pair; serialises to one entry of a certificate's ``pairs`` list.
+
+    :param agents: ``(i, j)`` with ``i < j``.
+    :param steps: one :class:`StepResult` per step.
+    :param seconds: total wall time of the pair.
+    :param verified_safe: the one-step RBPOA lies inside the collision set (Lemma 1 of the paper:
+        the pair then never collides from a non-colliding start).
+    """
+
+    agents: tuple[int, int]
+    steps: list[StepResult]
+    seconds: float
+    verified_safe: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """The certificate's pair entry."""
+        return {
+            "agents": [int(self.agents[0]), int(self.agents[1])],
+            "steps": [s.to_dict() for s in self.steps],
+            "seconds": float(self.seconds),
+            "verified_safe": bool(self.verified_safe),
+        }
+
+
+def _check_inputs(
+    system: MultiAgentSystem, networks: Sequence[ReLUNetwork], i: int, j: int, directions
+) -> NDArray[np.float64]:
+    if len(networks) != system.n_agents:
+        raise ValueError(
+            f"networks: need one policy per agent ({system.n_agents}), got {len(networks)}"
+        )
+    if not (0 <= i < j < system.n_agents):
+        raise ValueError(f"agents: need 0 <= i < j < {system.n_agents}, got ({i}, {j})")
+    D = np.asarray(directions, dtype=np.float64)
+    if D.ndim != 2 or D.shape[1] != 2 or D.shape[0] < 3 or not np.all(np.isfinite(D)):
+        raise ValueError(f"directions: expected a finite (K >= 3, 2) array, got shape {D.shape}")
+    if np.any(np.linalg.norm(D, axis=1) == 0):
+        raise ValueError("directions: a direction is zero")
+    return D
+
+
+def _solve_step(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    *,
+    next_state_in_domain: bool,
+    time_limit: float | None,
+    mip_rel_gap: float,
+    mip_abs_gap: float,
+    obbt: bool,
+    progress: Callable[[int], Any] | None,
+    _released_noise_bug: bool,
+) -> StepResult:
+    kw = dict(next_state_in_domain=next_state_in_domain, _released_noise_bug=_released_noise_bug)
+    t0 = time.perf_counter()
+    bounds = interval_pair_bounds(system, networks, i, j)
+    n_interval = PairModel(system, networks, i, j, target, bounds, **kw).n_binaries
+    obbt_lps = 0
+    if obbt:
+        bounds, report = tighten_bounds(system, networks, i, j, target, bounds, **kw)
+        obbt_lps = report.lps
+    t1 = time.perf_counter()
+    model = PairModel(system, networks, i, j, target, bounds, **kw)
+    options: dict[str, Any] = {"mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap}
+    if time_limit is not None:
+        if not np.isfinite(time_limit) or time_limit <= 0:
+            raise ValueError(f"time_limit: must be positive seconds, got {time_limit!r}")
+        options["time_limit"] = float(time_limit)
+    h = new_highs(**options)
+    model.attach(h)
+    cols = model.objective_columns().astype(np.int32)
+    t2 = time.perf_counter()
+    offsets: list[float | None] = []
+    status: list[str] = []
+    seconds: list[float] = []
+    nodes: list[int] = []
+    witnesses: list = []
+    prev: highspy.HighsSolution | None = None
+    empty = False
+    for k, c in enumerate(D):
+        if empty:  # same feasible set for every direction
+            witnesses.append(None)
+            offsets.append(None)
+            status.append(STATUS_INFEASIBLE)
+            seconds.append(0.0)
+            nodes.append(0)
+            if progress is not None:
+                progress(1)
+            continue
+        ts = time.perf_counter()
+        h.changeColsCost(len(cols), cols, model.direction_cost(c))
+        if prev is not None:
+            h.setSolution(prev)  # warm start: the previous optimum is feasible here too
+        h.run()
+        ms = h.getModelStatus()
+        info = h.getInfo()
+        if ms == highspy.HighsModelStatus.kInfeasible:
+            if k > 0:
+                raise VerificationError(
+                    f"pair ({i}, {j}): direction {k} infeasible after earlier directions were "
+                    "feasible (the feasible set does not depend on the direction)"
+                )
+            empty = True
+            witnesses.append(None)
+            offsets.append(None)
+            status.append(STATUS_INFEASIBLE)
+        elif ms in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kTimeLimit):
+            bound = float(info.mip_dual_bound)
+            if ms == highspy.HighsModelStatus.kOptimal and not np.isfinite(bound):
+                raise VerificationError(
+                    f"pair ({i}, {j}), direction {k}: optimal but the dual bound is {bound}"
+                )
+            offsets.append(bound - offset_margin(bound) if np.isfinite(bound) else None)
+            status.append(
+                STATUS_OPTIMAL if ms == highspy.HighsModelStatus.kOptimal else STATUS_TIME_LIMIT
+            )
+            if info.primal_solution_status == highspy.kSolutionStatusFeasible:
+                prev = h.getSolution()
+                x = np.asarray(prev.col_value)
+                witnesses.append(
+                    (
+                        x[model.s].reshape(system.n_agents, -1),
+                        [x[y].reshape(system.n_agents, -1) for y in model.y],
+                    )
+                )
+            else:
+                witnesses.append(None)
+        else:
+            raise VerificationError(
+                f"pair ({i}, {j}), direction {k} {c.tolist()}: HiGHS ended with "
+                f"{h.modelStatusToString(ms)!r}; no sound offset"
+            )
+        seconds.append(time.perf_counter() - ts)
+        nodes.append(int(info.mip_node_count))
+        if progress is not None:
+            progress(1)
+    return StepResult(
+        directions=D.copy(),
+        offsets=offsets,
+        empty=empty,
+        status=status,
+        verified_safe=step_verified_safe(system.collision, D, offsets, empty),
+        binaries=model.n_binaries,
+        binaries_interval=n_interval,
+        obbt_lps=obbt_lps,
+        seconds_build=(t2 - t1),
+        seconds_obbt=(t1 - t0),
+        seconds_milp=seconds,
+        nodes=nodes,
+        witnesses=witnesses,
+    )
+
+
+def verify_pair(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    directions: ArrayLike,
+    steps: int = 1,
+    next_state_in_domain: bool = False,
+    time_limit: float | None = None,
+    progress: Callable[[int], Any] | None = None,
+    *,
+    mip_rel_gap: float = MIP_REL_GAP,
+    mip_abs_gap: float = MIP_ABS_GAP,
+    obbt: bool = True,
+    _released_noise_bug: bool = False,
+) -> PairResult:
+    """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
+
+    :param system: the system description.
+    :param networks: one policy per agent, in agent order (every policy sees the joint state).
+    :param i: first agent.
+    :param j: second agent (``i < j``); the relative position is ``p_j - p_i``.
+    :param directions: ``(K, 2)`` directions (need not be unit length; offsets are in their units).
+    :param steps: number of backward steps ``tau >= 1``.
+    :param next_state_in_domain: also require the next states of ``i, j`` to lie in X (the paper's
+        released code did; off by default, which is the more conservative choice).
+    :param time_limit: seconds per MILP (``None``: no limit). A stopped solve keeps a sound bound.
+    :param progress: called with ``1`` after every MILP (e.g. ``tqdm.update``).
+    :param mip_rel_gap: HiGHS relative gap (the offset is the dual bound whatever the gap).
+    :param mip_abs_gap: HiGHS absolute gap.
+    :param obbt: tighten the neuron bounds by LPs before the MILPs.
+    :param _released_noise_bug: tests only: noise in ``[0, eps]`` (the released code's bug).
+    """
+    D = _check_inputs(system, networks, i, j, directions)
+    if int(steps) != steps or steps < 1:
+        raise ValueError(f"steps: need a whole number >= 1, got {steps!r}")
+    t0 = time.perf_counter()
+    target = (system.collision.H, system.collision.d)
+    results: list[StepResult] = []
+    for _ in range(int(steps)):
+        if results and results[-1].empty:
+            # nothing reaches an empty set: the next backprojection set is empty too
+            results.append(
+                StepResult(D.copy(), [None] * len(D), True, [STATUS_INFEASIBLE] * len(D), True)
+            )
+            if progress is not None:
+                progress(len(D))
+            continue
+        res = _solve_step(
+            system, networks, i, j, D, target,
+            next_state_in_domain=next_state_in_domain, time_limit=time_limit,
+            mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, progress=progress,
+            _released_noise_bug=_released_noise_bug,
+        )  # fmt: skip
+        results.append(res)
+        keep = [k for k, o in enumerate(res.offsets) if o is not None]
+        # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)
+        target = (-D[keep], -np.array([res.offsets[k] for k in keep], dtype=np.float64))
+    return PairResult(
+        agents=(int(i), int(j)),
+        steps=results,
+        seconds=time.perf_counter() - t0,
+        verified_safe=results[0].verified_safe,
+    )
+
+
+def verify_system(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    directions: ArrayLike,
+    steps: int = 1,
+    next_state_in_domain: bool = False,
+    time_limit: float | None = None,
+    progress: Callable[[int], Any] | None = None,
+    *,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    on_pair: Callable[[PairResult], Any] | None = None,
+    **kwargs: Any,
+) -> list[PairResult]:
+    """:func:`verify_pair` for every pair (``i < j``), one after another.
+
+    :param pairs: the pairs to verify (default: all, :attr:`MultiAgentSystem.pairs`).
+    :param on_pair: called with each finished :class:`PairResult` (e.g. to append it to a
+        certificate file as it completes).
+    :param kwargs: passed on to :func:`verify_pair`.
+    :return: the pair results in order.
+    """
+    out = []
+    for i, j in pairs if pairs is not None else system.pairs:
+        res = verify_pair(
+            system, networks, i, j, directions, steps, next_state_in_domain, time_limit,
+            progress, **kwargs,
+        )  # fmt: skip
+        out.append(res)
+        if on_pair is not None:
+            on_pair(res)
+    return out

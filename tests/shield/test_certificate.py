@@ -1,0 +1,121 @@
+"""Certificates: write atomically, load, validate with errors naming the field, policy hashes."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from rebar_env.geometry import Polygon, unit_directions
+from rebar_env.scenarios import make_scenario
+from shield.certificate import (
+    build_certificate,
+    check_policies,
+    load_certificate,
+    validate_certificate,
+    write_certificate,
+)
+from shield.rebar import PairResult, StepResult, step_verified_safe
+
+from .test_encoding import _random_nets
+
+
+def _pair(system, radius: float, steps: int = 1) -> PairResult:
+    D = unit_directions(12)
+    offs = list(Polygon.box(radius).support(D))
+    st = [
+        StepResult(D, offs, False, ["optimal"] * 12,
+                   step_verified_safe(system.collision, D, offs, False))
+        for _ in range(steps)
+    ]  # fmt: skip
+    return PairResult((0, 1), st, 1.5, st[0].verified_safe)
+
+
+@pytest.fixture
+def setup():
+    system = make_scenario("rvo-pair-si").system
+    nets = _random_nets(np.random.default_rng(0), system.joint_state_dim)
+    return system, nets
+
+
+def test_roundtrip_and_verdicts(tmp_path, setup):
+    system, nets = setup
+    for radius, safe in ((0.8, True), (1.4, False)):
+        data = build_certificate(system, nets, ["a.npz", "b.npz"], unit_directions(12),
+                                 [_pair(system, radius, steps=2)], steps=2)
+        path = write_certificate(tmp_path / "cert.json", data)
+        cert = load_certificate(path)
+        assert cert.system == system
+        assert cert.pairs == [(0, 1)]
+        assert cert.verified_safe is safe and cert.complete
+        poly = cert.pair(0, 1).polygons[0]
+        assert isinstance(poly, Polygon) and poly.area == pytest.approx((2 * radius) ** 2)
+        check_policies(cert, nets)
+    assert not list(tmp_path.glob(".cert.json.*"))  # no temp file left behind
+
+
+def test_partial_certificate_is_not_safe(tmp_path, setup):
+    system = make_scenario("vector-field-10").system
+    nets = _random_nets(np.random.default_rng(0), system.joint_state_dim, n=10)
+    data = build_certificate(system, nets, [None] * 10, unit_directions(12), [_pair(system, 0.8)])
+    assert data["complete"] is False and data["verified_safe"] is False
+    cert = load_certificate(write_certificate(tmp_path / "c.json", data))
+    assert cert.pairs == [(0, 1)] and not cert.complete and not cert.verified_safe
+
+
+def test_check_policies_refuses_other_weights(setup):
+    system, nets = setup
+    cert_data = build_certificate(system, nets, [None, None], unit_directions(12),
+                                  [_pair(system, 0.8)])
+    from shield.certificate import Certificate
+
+    cert = Certificate.from_dict(cert_data)
+    other = _random_nets(np.random.default_rng(1), system.joint_state_dim)
+    with pytest.raises(ValueError, match="agent 0"):
+        check_policies(cert, other)
+    with pytest.raises(ValueError, match="2 agents"):
+        check_policies(cert, nets[:1])
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.pop("format"), "format"),
+        (lambda d: d.update(version=2), "version"),
+        (lambda d: d["system"].pop("A"), "system"),
+        (lambda d: d.update(system_hash="0" * 64), "system_hash"),
+        (lambda d: d["policies"].pop(), "policies"),
+        (lambda d: d["pairs"][0]["steps"][0]["offsets"].pop(), "offsets"),
+        (lambda d: d["pairs"][0]["steps"][0]["offsets"].__setitem__(0, "x"), "offsets\\[0\\]"),
+        (lambda d: d["pairs"][0]["steps"][0]["status"].__setitem__(0, "maybe"), "status"),
+        (lambda d: d["pairs"][0]["steps"][0].update(verified_safe=False), "verified_safe"),
+        (lambda d: d["pairs"][0].update(agents=[1, 1]), "agents"),
+        (lambda d: d["pairs"][0]["steps"][0].update(directions=[[1.0]]), "directions"),
+        (lambda d: d.update(verified_safe=True, pairs=[]), "verified_safe"),
+    ],
+)
+def test_validation_names_the_field(tmp_path, setup, mutate, field):
+    system, nets = setup
+    good = build_certificate(system, nets, [None, None], unit_directions(12), [_pair(system, 0.8)])
+    bad = copy.deepcopy(good)
+    mutate(bad)
+    with pytest.raises(ValueError, match=field):
+        validate_certificate(bad)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=field):
+        load_certificate(path)
+    with pytest.raises(ValueError, match=field):
+        write_certificate(tmp_path / "never.json", bad)
+    assert not (tmp_path / "never.json").exists()
+
+
+def test_not_json(tmp_path):
+    p = tmp_path / "x.json"
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="not a JSON"):
+        load_certificate(p)
+    with pytest.raises(FileNotFoundError):
+        load_certificate(tmp_path / "missing.json")
