@@ -150,14 +150,20 @@ def _convex_hull(points: NDArray[np.float64]) -> NDArray[np.float64]:
     def cross(o, a, b) -> float:
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
+    def not_left(o, a, b) -> bool:
+        # collinear or clockwise, relative to the lengths (an absolute threshold would drop a
+        # true vertex whenever two points are very close)
+        scale = np.hypot(a[0] - o[0], a[1] - o[1]) * np.hypot(b[0] - o[0], b[1] - o[1])
+        return cross(o, a, b) <= 1e-12 * scale
+
     lower: list = []
     for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-12:
+        while len(lower) >= 2 and not_left(lower[-2], lower[-1], p):
             lower.pop()
         lower.append(p)
     upper: list = []
     for p in pts[::-1]:
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-12:
+        while len(upper) >= 2 and not_left(upper[-2], upper[-1], p):
             upper.pop()
         upper.append(p)
     return np.array(lower[:-1] + upper[:-1])
@@ -187,4 +193,8 @@ def _halfplane_vertices(H: NDArray[np.float64], d: NDArray[np.float64]) -> NDArr
     gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
     if np.max(gaps) >= np.pi - 1e-12:
         return np.zeros((0, 2))
+    # Several lines through one vertex give copies of it that differ by rounding (1e-16); merge
+    # them first, or the hull's collinearity test can drop a true vertex next to a copy.
+    snap = 1e-12 * max(1.0, float(np.max(np.abs(pts))))
+    pts = np.round(pts / snap) * snap
     return _convex_hull(pts)
