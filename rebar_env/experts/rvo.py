@@ -12,7 +12,10 @@ collision with neighbour ``j``: the first ``t >= 0`` at which the relative posit
 reciprocal velocity obstacle: apex ``(v_i + v_j) / 2``); ``1 / tc = 0`` when it never does. A static
 agent does not reciprocate, so against it the velocity obstacle is the plain one (``v - v_j``). A
 pair already inside the inflated polygon scores each candidate by how fast it leaves through the
-nearest facet (not through the other agent). The candidates are kept inside the position domain.
+nearest facet (not through the other agent). Passing close to a neighbour on its right side (j
+on i's right) costs ``side_bias * w / t`` more (``t`` the time of closest approach), so
+mirror-symmetric pairs do not pick mirrored sides (the reciprocal dance) but both keep right.
+The candidates are kept inside the position domain.
 
 Positions and velocities come from the agent's own (noisy) observation. Single integrators output
 the chosen velocity as the control; double integrators the velocity change ``(v_new - v) / dt``,
@@ -27,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.experts.base import Expert
+from rebar_env.geometry import Polygon
 from rebar_env.scenarios import Scenario
 
 __all__ = ["RVOExpert"]
@@ -46,6 +50,8 @@ class RVOExpert(Expert):
     :param grid: candidates per axis of the reachable-velocity box (``grid**2`` in all).
     :param approach_gain: ``k`` in ``|v_pref| = min(v_max, k |g - p|)`` as a fraction of the
         deadbeat gain (``1 / g`` for single, ``1 / dt`` for double integrators).
+    :param side_bias: weight of the keep-right penalty for candidates that pass close to a
+        neighbour with the neighbour on the right (so pairs agree on a side).
     """
 
     name = "rvo"
@@ -57,6 +63,7 @@ class RVOExpert(Expert):
         margin: float | None = None,
         grid: int = 11,
         approach_gain: float = 0.5,
+        side_bias: float = 0.5,
     ) -> None:
         super().__init__(scenario)
         if not np.isfinite(weight) or weight < 0:
@@ -72,12 +79,19 @@ class RVOExpert(Expert):
         self.weight = float(weight)
         self.margin = float(margin)
         self.approach_gain = float(approach_gain)
+        if not np.isfinite(side_bias) or side_bias < 0:
+            raise ValueError(f"side_bias: must be >= 0, got {side_bias!r}")
+        self.side_bias = float(side_bias)
         s = np.linspace(0.0, 1.0, int(grid))
         gx, gy = np.meshgrid(s, s, indexing="ij")
         self._grid = np.stack([gx.ravel(), gy.ravel()], axis=1)  # (K0, 2) in [0, 1]^2
         poly = self.system.collision
         self._H = poly.H  # (F, 2)
         self._h = poly.d + self.margin * np.linalg.norm(poly.H, axis=1)  # inflated offsets
+        inflated = Polygon(self._H, self._h)
+        self._near = float(np.max(np.linalg.norm(inflated.vertices, axis=1))) + 0.5 * float(
+            np.max(np.linalg.norm(poly.vertices, axis=1))
+        )
         n = self.n_agents
         self._neighbours = np.array([[j for j in range(n) if j != i] for i in range(n)])
         # preferred speed: the largest speed every direction allows
@@ -127,6 +141,28 @@ class RVOExpert(Expert):
         q_lo = np.where(double, 2.0 * (p_lo - p) / g - v, p_lo - p)
         q_hi = np.where(double, 2.0 * (p_hi - p) / g - v, p_hi - p)
         return np.clip(q_lo, lo, hi), np.clip(q_hi, lo, hi)
+
+    def _side_penalty(self, alpha, beta, cand, rel):
+        """``side_bias * w / t`` for candidates passing within ``near`` of j on its right side.
+
+        ``w = alpha v - beta`` moves i relative to j (``rel = p_j - p_i``); ``t`` is the time of
+        closest approach, ``near`` the circumradius of the inflated polygon plus half that of
+        the collision polygon.
+        """
+        if self.side_bias == 0.0:
+            return 0.0
+        al = alpha[..., None]  # (M, J, 1)
+        cx, cy = cand[..., None, :, 0], cand[..., None, :, 1]  # (B, M, 1, K)
+        rx, ry = rel[..., 0, None], rel[..., 1, None]  # (B, M, J, 1)
+        bx, by = beta[..., 0, None], beta[..., 1, None]
+        wx, wy = al * cx - bx, al * cy - by  # (B, M, J, K)
+        cross = wx * ry - wy * rx  # > 0: j on i's left (i keeps right)
+        dw = wx * rx + wy * ry
+        ww = np.maximum(wx * wx + wy * wy, 1e-12)
+        t_ca = dw / ww
+        dist2 = rx * rx + ry * ry - dw * t_ca  # |rel - t w|^2 at the closest approach
+        near = (t_ca > 0) & (dist2 < self._near**2) & (cross < 0)
+        return np.where(near, self.side_bias * self.weight / np.maximum(t_ca, _INSIDE_TC), 0.0)
 
     def _controls(self, agents: NDArray[np.intp], obs: NDArray[np.float64]) -> NDArray[np.float64]:
         b = obs.shape[0]
@@ -187,6 +223,9 @@ class RVOExpert(Expert):
                 never |= (s_f == 0) & (a_f > 0)
             hits = ~never & (enter <= leave)
             penalty = np.where(hits, self.weight / np.maximum(enter, _INSIDE_TC), 0.0)
+            # keep right: passing close to j on the right costs extra, which breaks the mirror
+            # symmetry behind reciprocal dances (both agents of a pair pick the same side)
+            penalty = penalty + self._side_penalty(alpha, beta, cand, p_j - p_i[..., None, :])
             # an overlapping pair should leave through its nearest facet (not through the other
             # agent): charge the time that takes
             near = np.argmax(a, axis=-1)  # (B, M, J)
