@@ -32,13 +32,14 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.system import POSITION, MultiAgentSystem
 
-__all__ = ["CheckResult", "OnlineChecker", "PairSets", "BACKENDS"]
+__all__ = ["CheckResult", "OnlineChecker", "PairSets", "BACKENDS", "pair_sets_from_certificate"]
 
 BACKENDS = ("exact", "highs")
 DEFAULT_TOL = 1e-7
@@ -291,6 +292,25 @@ class OnlineChecker:
         if not np.all(np.isfinite(arr)):
             raise ValueError("y: contains NaN or infinite values")
         return arr
+
+
+def pair_sets_from_certificate(certificate: Any) -> list[PairSets]:
+    """The per-pair RBPOAs of a :class:`shield.certificate.Certificate` (``null`` = ``-inf``)."""
+    out = []
+    for entry in certificate.entries:
+        steps = entry.raw["steps"]
+        out.append(
+            PairSets(
+                agents=entry.agents,
+                directions=tuple(np.asarray(st["directions"], dtype=np.float64) for st in steps),
+                offsets=tuple(
+                    np.array([-np.inf if o is None else o for o in st["offsets"]], dtype=float)
+                    for st in steps
+                ),
+                empty=tuple(bool(st["empty"]) for st in steps),
+            )
+        )
+    return out
 
 
 def _domain_test(system: MultiAgentSystem) -> tuple[NDArray, NDArray, NDArray[np.bool_]]:

@@ -1,0 +1,298 @@
+"""The runtime shield: a PettingZoo parallel wrapper that flags or overrides actions.
+
+``ShieldWrapper(env, certificate, mode="flag" | "shield", backup=None, horizon=None)``
+
+What is guaranteed (assuming the true joint state stays in the domain X of the certificate, the
+measurement noise stays within the system's ``eps``, and the backup policies are exactly the
+certified ones; the wrapper checks their hashes):
+
+* When the certificate is **verified safe** (every pair's RBPOA lies inside its collision set),
+  the verified policies never collide from a non-colliding start (the paper's Lemma 1 and 2).
+* Otherwise, in ``flag`` mode: after any step at which a pair is certified (its uncertainty set
+  misses its RBPOA), that pair does not collide at the next step, if every agent runs its verified
+  policy. ``horizon = k`` certifies ``k`` steps ahead with a ``k``-step certificate.
+* In ``shield`` mode (post-posed, the simplex idea): the proposed actions of any learner are
+  accepted only if, for every pair, the exactly predicted set of next relative positions (linear
+  dynamics, the measurement-noise box of the current state, the known actions) misses both the
+  collision set and the pair's RBPOA, so the verified backup can take over safely one step later.
+  Otherwise the agents of each offending pair switch to their backup actions, and the check is
+  repeated, growing the switched set to a fixed point. A pair whose two agents both run the
+  backup is accepted when the pair is certified now (the certificate's guarantee). All agents on
+  backup is the last resort. Hence, from a certified state, the step that follows an accepted or
+  overridden step is collision-free. When no option is certified (a pair offends even with every
+  agent on backup), ``info[agent]["shield"]["event"]`` says ``"no_certified_option"``, and when
+  the measurement's uncertainty box leaves X (the prediction no longer bounds the true state) it
+  says ``"outside_domain"``: in both cases the wrapper applies the backup and does not hide it.
+  Every step whose ``event`` is ``None`` is followed by a collision-free step.
+
+What goes into ``info[agent]["shield"]``: ``certified`` (all pairs of the agent certified this
+step), ``uncertified_pairs``, ``outside_domain``, ``latency_us`` (the check), and in shield mode
+``shield_intervened``, ``proposed_action``, ``applied_action``, ``correction_norm``, ``event``.
+``info[agent]["cost"]`` keeps the env's collision cost. The final info of an episode adds
+``shield_episode`` totals (steps, interventions, certified steps, events).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from rebar_env.system import POSITION, MultiAgentSystem
+from shield.certificate import Certificate, check_policies, load_certificate
+from shield.network import ReLUNetwork, load_network
+from shield.online import OnlineChecker, PairSets, pair_sets_from_certificate
+
+__all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
+
+MODES = ("flag", "shield")
+RBPOA_COLOR = (255, 150, 0, 70)
+UNCERTIFIED_COLOR = (220, 30, 30, 110)
+
+
+class ShieldWrapper(BaseParallelWrapper):
+    """Flag or override actions of a :class:`rebar_env.env.RebarParallelEnv` with a certificate.
+
+    :param env: the parallel environment (a ``RebarParallelEnv`` or a wrapper around one).
+    :param certificate: a :class:`shield.certificate.Certificate` or a path to one.
+    :param mode: ``"flag"`` (pass actions through, report) or ``"shield"`` (override unsafe ones).
+    :param backup: the verified policies, one :class:`ReLUNetwork` per agent; by default loaded
+        from the paths recorded in the certificate. Their hashes must match the certificate.
+    :param horizon: steps ahead to certify (``1..`` the certificate's steps; default: all).
+    :param intervention_penalty: subtracted from an agent's reward on steps it was overridden.
+    :param backend: online check backend, ``"exact"`` or ``"highs"``.
+    :param assume_in_domain: passed to the online check (trust that the true state is in X).
+    :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        certificate: Any,
+        mode: str = "flag",
+        backup: Sequence[ReLUNetwork] | None = None,
+        horizon: int | None = None,
+        intervention_penalty: float = 0.0,
+        backend: str = "exact",
+        assume_in_domain: bool = False,
+    ) -> None:
+        super().__init__(env)
+
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        cert = certificate
+        if not isinstance(cert, Certificate):
+            cert = load_certificate(certificate)
+        base = env.unwrapped
+        system: MultiAgentSystem = base.system
+        if cert.system.measurement != system.measurement:
+            raise ValueError(
+                f"certificate: verified for the {cert.system.measurement!r} measurement model but "
+                f"the env uses {system.measurement!r}"
+            )
+        if cert.system != system:
+            raise ValueError(
+                "certificate: its system description (dynamics, limits, domain, noise or "
+                "collision set) differs from the env's; re-verify for this env"
+            )
+        self.certificate = cert
+        self.mode = mode
+        self.backend = backend
+        self.assume_in_domain = bool(assume_in_domain)
+        self.intervention_penalty = float(intervention_penalty)
+        if not cert.complete:
+            missing = sorted(set(system.pairs) - set(cert.pairs))
+            raise ValueError(f"certificate: incomplete, pairs {missing[:5]} are not verified")
+        self.checker = OnlineChecker(system, pair_sets_from_certificate(cert))
+        n_steps = self.checker.n_steps
+        self.horizon = n_steps if horizon is None else int(horizon)
+        if not 1 <= self.horizon <= n_steps:
+            raise ValueError(f"horizon: the certificate covers 1..{n_steps} steps, got {horizon}")
+        self.backup = list(backup) if backup is not None else load_certified_policies(cert)
+        check_policies(cert, self.backup)
+        self._collision = OnlineChecker(
+            system,
+            [
+                PairSets(p, (-system.collision.H,), (-system.collision.d,), (False,))
+                for p in self.checker.pairs
+            ],
+        )
+        self._system = system
+        self._pi = np.array([p[0] for p in self.checker.pairs])
+        self._pj = np.array([p[1] for p in self.checker.pairs])
+        a_pos = np.abs(system.A[:, POSITION, :])  # (N, 2, 4)
+        growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
+        self._next_radius = growth[self._pi] + growth[self._pj]
+        self._totals: dict[str, float] = {}
+        self._last_check: Any = None
+
+    # -- PettingZoo API -----------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self._totals = {
+            "steps": 0,
+            "interventions": 0,
+            "agent_interventions": 0,
+            "certified_steps": 0,
+            "no_certified_option": 0,
+            "collisions": 0,
+        }
+        self._observe()
+        return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
+
+    def step(self, actions: dict[str, Any]):
+        base = self.env.unwrapped
+        agents = base.possible_agents
+        proposed = np.stack([np.asarray(actions[a], dtype=np.float64) for a in agents])
+        applied, switched, event = proposed, np.zeros(len(agents), dtype=bool), None
+        if self.mode == "shield":
+            applied, switched, event = self._shield(proposed)
+            actions = {a: applied[k] for k, a in enumerate(agents)}
+        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        if self.intervention_penalty and switched.any():
+            for k, a in enumerate(agents):
+                if switched[k] and a in rewards:
+                    rewards[a] -= self.intervention_penalty
+        t = self._totals
+        t["steps"] += 1
+        t["interventions"] += int(switched.any())
+        t["agent_interventions"] += int(switched.sum())
+        t["no_certified_option"] += int(event == "no_certified_option")
+        t["collisions"] += int(any(info.get("cost", 0.0) > 0 for info in infos.values()))
+        self._observe()
+        infos = self._annotate(infos, proposed, applied, switched, event)
+        if any(terms.values()) or any(truncs.values()):
+            for a in infos:
+                infos[a]["shield_episode"] = dict(t)
+        return obs, rewards, terms, truncs, infos
+
+    def render(self):
+        base = self.env.unwrapped
+        renderer = getattr(base, "renderer", None)
+        if renderer is not None and self._last_check is not None:
+            state = base.true_state
+            polygons, highlighted = [], []
+            for p, (i, j) in enumerate(self.checker.pairs):
+                poly = self.certificate.pair(i, j).polygons[0]
+                uncertified = not bool(self._last_check.certified[0, p])
+                if poly is not None:
+                    color = UNCERTIFIED_COLOR if uncertified else RBPOA_COLOR
+                    polygons.append((poly.vertices + state[i, POSITION], color))
+                if uncertified:
+                    highlighted.append((i, j))
+            renderer.set_overlay(polygons=polygons, highlighted_pairs=highlighted)
+        return self.env.render()
+
+    # -- the check ----------------------------------------------------------------------------
+    def _measurement(self) -> NDArray[np.float64]:
+        """The float64 measurement used for the check (agent 0's under independent noise)."""
+        return self.env.unwrapped.measured_state[0]
+
+    def _observe(self) -> None:
+        start = time.perf_counter()
+        self._last_check = self.checker.check(
+            self._measurement(),
+            steps=self.horizon,
+            backend=self.backend,
+            assume_in_domain=self.assume_in_domain,
+        )
+        self._latency_us = 1e6 * (time.perf_counter() - start)
+        self._totals["certified_steps"] = self._totals.get("certified_steps", 0) + int(
+            self._last_check.certified.all()
+        )
+
+    def _backup_actions(self) -> NDArray[np.float64]:
+        base = self.env.unwrapped
+        measured = base.measured_state  # (M, N, 4)
+        n = base.system.n_agents
+        out = np.empty((n, 2))
+        for k, net in enumerate(self.backup):
+            y = measured[k if measured.shape[0] > 1 else 0].reshape(-1)
+            out[k] = net(y)
+        return self._system.clip_control(out)
+
+    def _predicted_unsafe(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
+        """Pairs whose predicted next relative-position box meets the collision set or RBPOA."""
+        system = self._system
+        nxt = system.step(y, u)  # next state of the measured state; radius covers the noise
+        center = (nxt[self._pj, POSITION] - nxt[self._pi, POSITION])[None]
+        radius = self._next_radius
+        hits = self._collision.intersects_box(center, radius, steps=1)[0]
+        hits |= self.checker.intersects_box(center, radius, steps=1)[0]
+        return hits
+
+    def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
+        system = self._system
+        y = self._measurement()
+        proposed = system.clip_control(np.nan_to_num(proposed, nan=0.0))
+        backup = self._backup_actions()
+        certified_now = self._last_check.certified[0]
+        n = system.n_agents
+        if self._last_check.outside_domain[0].any():
+            # The measurement no longer bounds the true state: nothing can be predicted.
+            return backup, np.ones(n, dtype=bool), "outside_domain"
+        switched = np.zeros(n, dtype=bool)
+        while True:
+            u = np.where(switched[:, None], backup, proposed)
+            unsafe = self._predicted_unsafe(y, u)
+            both_backup = switched[self._pi] & switched[self._pj]
+            offending = unsafe & ~(both_backup & certified_now)
+            if not offending.any():
+                return u, switched, None
+            grown = switched.copy()
+            grown[self._pi[offending]] = True
+            grown[self._pj[offending]] = True
+            if np.array_equal(grown, switched):
+                return backup, np.ones(n, dtype=bool), "no_certified_option"
+            switched = grown
+
+    def _annotate(self, infos, proposed, applied, switched, event):
+        check = self._last_check
+        base = self.env.unwrapped
+        agents = base.possible_agents
+        pairs = self.checker.pairs
+        uncertified = [pairs[p] for p in np.flatnonzero(~check.certified[0])]
+        outside = bool(check.outside_domain[0].any())
+        for k, a in enumerate(agents):
+            if a not in infos:
+                continue
+            mine = [p for p in uncertified if k in p]
+            entry: dict[str, Any] = {
+                "certified": not mine,
+                "uncertified_pairs": mine,
+                "outside_domain": outside,
+                "latency_us": self._latency_us,
+            }
+            if self.mode == "shield" and proposed is not None:
+                entry.update(
+                    shield_intervened=bool(switched[k]),
+                    proposed_action=proposed[k].copy(),
+                    applied_action=applied[k].copy(),
+                    correction_norm=float(np.linalg.norm(applied[k] - proposed[k])),
+                    event=event,
+                )
+            infos[a]["shield"] = entry
+        return infos
+
+
+
+def load_certified_policies(certificate: Certificate) -> list[ReLUNetwork]:
+    """Load the policies from the paths recorded in ``certificate`` (hashes checked).
+
+    :raises ValueError: a policy was verified from memory (no path) or its hash differs.
+    :raises FileNotFoundError: a recorded path no longer exists.
+    """
+    nets = []
+    for a, entry in enumerate(certificate.data["policies"]):
+        path = entry.get("path")
+        if not path:
+            raise ValueError(
+                f"certificate: policy of agent {a} has no path; pass backup=[...] explicitly"
+            )
+        nets.append(load_network(path, input_dim=certificate.system.joint_state_dim))
+    check_policies(certificate, nets)
+    return nets
