@@ -56,7 +56,11 @@ def test_verdict_logic():
     assert not step_verified_safe(box, D, list(outer), empty=False)
     assert step_verified_safe(box, D, [None] * 8, empty=True)
     unbounded = list(inner)
-    unbounded[0] = None  # no bound in the direction (1, 0): the set is unbounded
+    for k in (0, 1, 7):  # no bound at 0, 45 and 315 degrees: the set is unbounded towards +x
+        unbounded[k] = None
+    bounded = list(inner)
+    bounded[0] = None  # the neighbours at +-45 degrees still bound it
+    assert step_verified_safe(box, D, bounded, empty=False)
     assert not step_verified_safe(box, D, unbounded, empty=False)
     assert polygon_from_offsets(D, unbounded) is None
     assert offset_margin(0.0) > 0 and offset_margin(-3.0) == pytest.approx(4e-6)
