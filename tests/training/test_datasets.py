@@ -100,3 +100,22 @@ def test_bad_dataset_files(tmp_path, pair):
         load_dataset(tmp_path / "d.npz", make_scenario("static-obstacle"))
     with pytest.raises(ValueError, match="expert"):
         collect_uniform(pair, "potential", 10, progress=False)
+
+
+def test_interrupted_write_keeps_the_previous_dataset(tmp_path, pair, monkeypatch):
+    old = collect_uniform(pair, "rvo", 100, seed=0, progress=False)
+    path = old.save(tmp_path / "d.npz")
+    new = collect_uniform(pair, "rvo", 200, seed=1, progress=False)
+    import training.io as io
+
+    def partial_then_interrupt(fh, **arrays):
+        fh.write(b"PK\x03\x04 half a zip file")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(io.np, "savez", partial_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        new.save(path)
+    monkeypatch.undo()
+    back = load_dataset(path, pair)
+    np.testing.assert_array_equal(back.obs, old.obs)
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
