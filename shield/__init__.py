@@ -3,7 +3,8 @@
 Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interval and LP bounds),
 :mod:`shield.milp` (the pair MILP), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
 :mod:`shield.certificate` (the certificate file), :mod:`shield.rbpua` (sampled under-approximations)
-and :mod:`shield.plot` (figures). The online check and the shield wrapper add their own exports.
+and :mod:`shield.plot` (figures); the online check (:mod:`shield.online`) and the runtime
+shield (:mod:`shield.wrapper`).
 """
 
 from shield.certificate import (
@@ -14,10 +15,16 @@ from shield.certificate import (
     write_certificate,
 )
 from shield.network import ReLUNetwork, load_network, save_network
+from shield.online import CheckResult, OnlineChecker, PairSets
 from shield.rebar import PairResult, StepResult, VerificationError, verify_pair, verify_system
+from shield.wrapper import ShieldWrapper
 
 __all__ = [
     "Certificate",
+    "CheckResult",
+    "OnlineChecker",
+    "PairSets",
+    "ShieldWrapper",
     "PairResult",
     "ReLUNetwork",
     "StepResult",

@@ -46,6 +46,7 @@ import numpy as np
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
+from shield.online import CheckResult, OnlineChecker, pair_sets_from_certificate
 from shield.rebar import STATUSES, PairResult, polygon_from_offsets, step_verified_safe
 
 __all__ = [
@@ -331,6 +332,41 @@ class Certificate:
             if e.agents == (i, j):
                 return e
         raise KeyError(f"certificate has no pair ({i}, {j})")
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per pair (the certificate's horizon)."""
+        return len(self.entries[0].empty) if self.entries else 0
+
+    def checker(self, tol: float | None = None) -> OnlineChecker:
+        """The online check over this certificate's pairs (built once and cached)."""
+        cached = self.__dict__.get("_checker")
+        if cached is None or (tol is not None and cached.tol != tol):
+            kwargs = {} if tol is None else {"tol": tol}
+            cached = OnlineChecker(self.system, pair_sets_from_certificate(self), **kwargs)
+            object.__setattr__(self, "_checker", cached)
+        return cached
+
+    def check(
+        self,
+        y: Any,
+        *,
+        backend: str = "exact",
+        steps: int = 1,
+        assume_in_domain: bool = False,
+    ) -> CheckResult:
+        """Online check of measured joint states against this certificate.
+
+        :param y: the measured joint state ``(N*4,)`` or a batch ``(B, N*4)``.
+        :param backend: ``"exact"`` (vectorised separating axes, default) or ``"highs"`` (LP).
+        :param steps: steps ahead (``1..n_steps``).
+        :param assume_in_domain: trust the true state is in X even at the domain boundary.
+        :return: ``CheckResult`` with ``certified``, ``outside_domain`` and ``intersects`` arrays
+            of shape ``(B, n_pairs)``, columns in :attr:`pairs` order.
+        """
+        return self.checker().check(
+            y, steps=steps, backend=backend, assume_in_domain=assume_in_domain
+        )
 
     @classmethod
     def from_dict(cls, data: dict) -> Certificate:

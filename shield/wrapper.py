@@ -45,7 +45,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import Certificate, check_policies, load_certificate
 from shield.network import ReLUNetwork, load_network
-from shield.online import OnlineChecker, PairSets, pair_sets_from_certificate
+from shield.online import OnlineChecker, PairSets
 
 __all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
 
@@ -107,7 +107,7 @@ class ShieldWrapper(BaseParallelWrapper):
         if not cert.complete:
             missing = sorted(set(system.pairs) - set(cert.pairs))
             raise ValueError(f"certificate: incomplete, pairs {missing[:5]} are not verified")
-        self.checker = OnlineChecker(system, pair_sets_from_certificate(cert))
+        self.checker = cert.checker()
         n_steps = self.checker.n_steps
         self.horizon = n_steps if horizon is None else int(horizon)
         if not 1 <= self.horizon <= n_steps:

@@ -179,3 +179,19 @@ def test_rendering_draws_the_rbpoa_overlay(cert_path):
     a, b = plain.render(), shielded.render()
     assert a.shape == b.shape and a.dtype == np.uint8
     assert np.any(a != b)
+
+
+def test_certificate_check_api_on_a_real_certificate(cert_path):
+    import shield
+
+    cert = shield.load_certificate(cert_path)
+    system = cert.system
+    rng = np.random.default_rng(7)
+    y = rng.uniform(system.x_low, system.x_high, size=(3000, 2, 4)).reshape(3000, -1)
+    exact = cert.check(y)
+    highs = cert.check(y, backend="highs")
+    assert exact.certified.shape == (3000, len(cert.pairs)) and cert.pairs == [(0, 1)]
+    assert np.array_equal(exact.certified, highs.certified)
+    assert 0.0 < exact.certified.mean() < 1.0
+    single = cert.check(y[0])
+    assert single.certified.shape == (1, 1) and single.certified[0, 0] == exact.certified[0, 0]
