@@ -41,13 +41,19 @@ from shield.bounds import (
     safe_lp_lower_bound,
     widen,
 )
+from shield.highs import new_highs
 from shield.network import ReLUNetwork
 
 __all__ = [
+    "FLOAT32_REL_SLACK",
     "LayerBounds",
     "PairModel",
+    "Region",
+    "full_region",
     "interval_pair_bounds",
+    "measurement_box",
     "new_highs",
+    "noise_radius",
     "tighten_bounds",
 ]
 
@@ -55,17 +61,6 @@ INF = highspy.kHighsInf
 _TINY = 1e-9
 LayerBounds = list[tuple[NDArray[np.float64], NDArray[np.float64]]]
 """Pre-activation bounds ``[(l_0, u_0), ..., (l_L, u_L)]`` of one network (last = raw output)."""
-
-
-def new_highs(**options: float | int | bool | str) -> highspy.Highs:
-    """A silent HiGHS instance with ``options`` set (the ``threads`` option is never touched)."""
-    h = highspy.Highs()
-    h.setOptionValue("output_flag", False)
-    for key, value in options.items():
-        status = h.setOptionValue(key, value)
-        if status != highspy.HighsStatus.kOk:
-            raise ValueError(f"HiGHS option {key}={value!r} was refused")
-    return h
 
 
 class _Builder:
