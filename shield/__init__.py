@@ -2,7 +2,8 @@
 
 Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interval and LP bounds),
 :mod:`shield.milp` (the pair MILP), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
-:mod:`shield.certificate` (the certificate file), :mod:`shield.rbpua` (sampled under-approximations)
+:mod:`shield.certificate` (the certificate file), :mod:`shield.parallel` (ReBAR-MA: all pairs
+in parallel, resume, cache), :mod:`shield.rbpua` (sampled under-approximations)
 and :mod:`shield.plot` (figures); the online check (:mod:`shield.online`) and the runtime
 shield (:mod:`shield.wrapper`).
 """
@@ -16,6 +17,14 @@ from shield.certificate import (
 )
 from shield.network import ReLUNetwork, load_network, save_network
 from shield.online import CheckResult, OnlineChecker, PairSets
+from shield.parallel import (
+    PairCache,
+    RunReport,
+    VerifyOptions,
+    parse_pairs,
+    run_verification,
+    verify_pairs,
+)
 from shield.rebar import PairResult, StepResult, VerificationError, verify_pair, verify_system
 from shield.wrapper import ShieldWrapper
 
@@ -25,16 +34,22 @@ __all__ = [
     "OnlineChecker",
     "PairSets",
     "ShieldWrapper",
+    "PairCache",
     "PairResult",
     "ReLUNetwork",
+    "RunReport",
     "StepResult",
     "VerificationError",
+    "VerifyOptions",
     "build_certificate",
     "check_policies",
     "load_certificate",
     "load_network",
+    "parse_pairs",
+    "run_verification",
     "save_network",
     "verify_pair",
+    "verify_pairs",
     "verify_system",
     "write_certificate",
 ]

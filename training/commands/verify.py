@@ -1,4 +1,20 @@
-"""``rebar verify``: compute the RBPOAs of every agent pair and write a certificate."""
+"""``rebar verify``: ReBAR-MA over every agent pair (in parallel), written to a certificate.
+
+Every pair ``i < j`` of the scenario is one sub-problem (the paper's Algorithm 2); the pairs run
+on a local ``spawn`` process pool (default: all cores, ``--workers N``) or on a Ray cluster
+(``--backend ray [--address ADDR]``). The certificate is rewritten atomically as each pair
+finishes, so an interrupted run keeps every finished pair and ``--resume`` computes only the rest.
+Finished pairs are also cached on disk (``--cache DIR``, default ``~/.cache/rebar``): re-verifying
+after retraining one agent recomputes only the pairs involving that agent.
+
+Examples::
+
+    rebar verify --scenario circle-swap --n-agents 4 --policies runs/bc/agent_{0,1,2,3}.npz \\
+        --directions 8 --out cert.json
+    rebar verify ... --pairs 0-1,2-3 --out cert.json          # two pairs only
+    rebar verify ... --resume --out cert.json                 # the rest, after an interruption
+    rebar verify ... --backend ray --address auto --out cert.json
+"""
 
 from __future__ import annotations
 
@@ -6,12 +22,24 @@ import argparse
 import sys
 
 NAME = "verify"
-HELP = "verify a policy set with ReBAR (one MILP per pair, direction and step); write a certificate"
+HELP = "verify a policy set with ReBAR-MA (every agent pair, in parallel); write a certificate"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``rebar verify``."""
     parser.add_argument("--scenario", required=True, help="scenario name (see `rebar demo`)")
+    parser.add_argument("--n-agents", type=_positive_int, default=None,
+                        help="number of agents, for scenarios of any size (circle-swap, ...)")
     parser.add_argument("--policies", nargs="+", required=True,
                         help="one .npz policy per agent, in agent order")  # fmt: skip
     parser.add_argument("--directions", type=int, default=40,
@@ -21,79 +49,91 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also require the next state to lie in X (the released code's model)")
     parser.add_argument("--time-limit", type=float, default=None,
                         help="seconds per MILP (a stopped MILP still gives a sound, looser bound)")
-    parser.add_argument("--pairs", nargs="*", default=None, metavar="I,J",
-                        help="only these pairs (default: all)")
+    parser.add_argument("--pairs", default=None, metavar="I-J[,I-J...]",
+                        help="only these pairs, e.g. 0-1,2-5 (default: all); the certificate "
+                        "still describes the whole system")
     parser.add_argument("--out", required=True, help="certificate path (JSON)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def _parse_pairs(items, n):
-    if items is None:
-        return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    pairs = []
-    for item in items:
-        try:
-            i, j = (int(v) for v in item.split(","))
-        except ValueError:
-            raise ValueError(f"--pairs: expected I,J, got {item!r}") from None
-        if not 0 <= i < j < n:
-            raise ValueError(f"--pairs: need 0 <= I < J < {n}, got {item!r}")
-        pairs.append((i, j))
-    return pairs
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the pairs already in --out (same system, policies, options) "
+                        "and verify only the others")
+    parser.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
+                        help="where pairs run: a local process pool (default), this process, "
+                        "or a Ray cluster")
+    parser.add_argument("--workers", type=_positive_int, default=None,
+                        help="worker processes (default: all cores); with --backend ray, the "
+                        "CPUs of the local cluster it starts")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster address (e.g. auto, ray://host:10001); default: start "
+                        "a local one")
+    parser.add_argument("--cache", default=None, metavar="DIR",
+                        help="pair cache folder (default: $REBAR_CACHE_DIR or ~/.cache/rebar)")
+    parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     """Verify, print a per-pair table, write the certificate (rewritten after every pair)."""
-    from tqdm import tqdm
-
     from rebar_env.geometry import unit_directions
     from rebar_env.scenarios import make_scenario
-    from shield.certificate import build_certificate, write_certificate
     from shield.network import load_network
-    from shield.rebar import verify_pair
+    from shield.parallel import PairCache, VerifyOptions, parse_pairs, run_verification
+    from shield.rebar import polygon_from_offsets
 
-    system = make_scenario(args.scenario).system
+    if args.backend != "ray" and args.address is not None:
+        raise ValueError("--address: only with --backend ray")
+    if args.no_cache and args.cache is not None:
+        raise ValueError("--cache and --no-cache: choose one")
+    overrides = {} if args.n_agents is None else {"n_agents": args.n_agents}
+    system = make_scenario(args.scenario, **overrides).system
     if len(args.policies) != system.n_agents:
         raise ValueError(
             f"--policies: scenario {args.scenario!r} has {system.n_agents} agents, got "
             f"{len(args.policies)} files"
         )
+    pairs = parse_pairs(args.pairs, system.n_agents)
+    options = VerifyOptions(steps=args.steps, next_state_in_domain=args.next_state_in_domain,
+                            time_limit=args.time_limit)  # fmt: skip
     nets = [load_network(p, input_dim=system.joint_state_dim) for p in args.policies]
     D = unit_directions(args.directions)
-    pairs = _parse_pairs(args.pairs, system.n_agents)
-    results = []
-    bar = tqdm(total=len(pairs) * args.steps * len(D), unit="MILP", disable=args.no_progress,
-               file=sys.stderr)  # fmt: skip
-
-    def write():
-        data = build_certificate(
-            system, nets, args.policies, D, results, steps=args.steps,
-            next_state_in_domain=args.next_state_in_domain, time_limit=args.time_limit,
+    cache = None if args.no_cache else PairCache(args.cache)
+    try:
+        report = run_verification(
+            system, nets, args.policies, D, args.out, pairs=pairs, options=options,
+            resume=args.resume, backend=args.backend, workers=args.workers,
+            address=args.address, cache=cache, progress=not args.no_progress,
         )  # fmt: skip
-        write_certificate(args.out, data)
-        return data
-
-    for i, j in pairs:
-        bar.set_description(f"pair ({i}, {j})")
-        results.append(
-            verify_pair(system, nets, i, j, D, args.steps, args.next_state_in_domain,
-                        args.time_limit, bar.update)  # fmt: skip
-        )
-        data = write()
-    bar.close()
-    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<12} verdict")
-    for res in results:
-        st = res.steps[0]
-        poly = st.polygon
-        area = "empty" if st.empty else ("unbounded" if poly is None else f"{poly.area:.3f}")
-        stopped = sum(s == "time_limit" for s in st.status)
-        status = f"{stopped} stopped" if stopped else ("infeasible" if st.empty else "optimal")
-        verdict = "SAFE" if res.verified_safe else "not verified"
-        print(f"{str(res.agents):>8} {res.seconds:8.1f} {st.binaries:>9} {area:>9}  "
-              f"{status:<12} {verdict}")  # fmt: skip
-        for k, later in enumerate(res.steps[1:], start=2):
-            p = later.polygon
-            a = "empty" if later.empty else ("unbounded" if p is None else f"{p.area:.3f}")
-            print(f"{'':>8} step {k}: area {a}, inside collision set: {later.verified_safe}")
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished pairs are in {args.out}; run again with --resume "
+              "to verify the rest", file=sys.stderr)  # fmt: skip
+        return 130
+    for note in report.notes:
+        print(note, file=sys.stderr)
+    data = report.certificate
+    source = {o.agents: o.source for o in report.outcomes}
+    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<12} "
+          f"{'from':<9} verdict")  # fmt: skip
+    for entry in data["pairs"]:
+        agents = tuple(entry["agents"])
+        st = entry["steps"][0]
+        poly = None if st["empty"] else polygon_from_offsets(st["directions"], st["offsets"])
+        area = "empty" if st["empty"] else ("unbounded" if poly is None else f"{poly.area:.3f}")
+        stopped = sum(s == "time_limit" for s in st["status"])
+        status = f"{stopped} stopped" if stopped else ("infeasible" if st["empty"] else "optimal")
+        verdict = "SAFE" if entry["verified_safe"] else "not verified"
+        binaries = st.get("profile", {}).get("binaries", "")
+        print(f"{str(agents):>8} {entry['seconds']:8.1f} {binaries:>9} {area:>9}  "
+              f"{status:<12} {source.get(agents, '?'):<9} {verdict}")  # fmt: skip
+        for k, later in enumerate(entry["steps"][1:], start=2):
+            p = None if later["empty"] else polygon_from_offsets(D, later["offsets"])
+            a = "empty" if later["empty"] else ("unbounded" if p is None else f"{p.area:.3f}")
+            print(f"{'':>8} step {k}: area {a}, inside collision set: {later['verified_safe']}")
+    n_all = len(system.pairs)
+    print(f"pairs: {len(data['pairs'])}/{n_all} in the certificate ({report.count('computed')} "
+          f"computed, {report.count('cached')} cached, {report.count('resumed')} resumed) in "
+          f"{report.seconds:.1f} s [{report.backend}"
+          f"{'' if report.workers is None else f', {report.workers} workers'}]")  # fmt: skip
+    if not data["complete"]:
+        print("certificate incomplete: verify the other pairs (e.g. with --resume) for a "
+              "system verdict")  # fmt: skip
     print(f"system verified safe: {data['verified_safe']}  ->  {args.out}")
     return 0
