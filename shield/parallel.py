@@ -451,12 +451,15 @@ def _worker_main(ctx: _Context, tasks: Any, results: Any, milp_progress: bool) -
     """A pool worker: pairs from ``tasks`` until ``None``; messages to ``results``.
 
     Messages: ``("start", pair, pid)``, ``("milp", n)``, ``("done", pair, entry)`` and
-    ``("error", pair, pid, exception, traceback)``. SIGINT is ignored: the parent decides.
+    ``("error", pair, pid, exception, traceback)``. SIGINT is ignored: the parent decides (and
+    terminates the workers); a worker whose parent died stops before its next pair.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pid = os.getpid()
+    pid, parent = os.getpid(), os.getppid()
     report = (lambda n: results.put(("milp", int(n)))) if milp_progress else None
     while True:
+        if os.getppid() != parent:  # the parent was killed: nobody will read the result
+            return
         item = tasks.get()
         if item is None:
             return
