@@ -14,6 +14,9 @@ policies evaluated with the same seed face the same episodes. Metrics:
   the visited observations (averaged over steps, agents and the two components).
 
 :func:`record_gif` renders one episode through the PettingZoo env (``render_mode="rgb_array"``).
+
+:func:`resolve_policy` also knows ``"random"``: a :class:`RandomPolicy`, uniform in U (a learner
+that knows nothing, the test case of a runtime shield).
 """
 
 from __future__ import annotations
@@ -31,19 +34,59 @@ from rebar_env.scenarios import Scenario
 from training.datasets import Policy, get_expert
 from training.policies import load_policy_set
 
-__all__ = ["evaluate", "record_gif", "resolve_policy"]
+__all__ = ["RandomPolicy", "evaluate", "record_gif", "resolve_policy"]
 
 
-def resolve_policy(spec: str | os.PathLike, scenario: Scenario) -> tuple[Policy, str]:
-    """A joint policy from a spec: ``"expert"``, ``"expert:<name>"`` or a policy directory.
+class RandomPolicy:
+    """A uniform-random joint policy: every agent's control uniform in its box U.
 
-    :param spec: the spec.
+    :param scenario: the scenario (control limits).
+    :param seed: seed of the generator; :meth:`reset` reseeds it (shielded rollouts call it with
+        each episode's seed so two runs see the same proposals).
+    """
+
+    def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
+        self.u_low = scenario.system.u_low.copy()
+        self.u_high = scenario.system.u_high.copy()
+        self.n_agents = scenario.n_agents
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Reseed the generator.
+
+        :param seed: the new seed.
+        """
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: NDArray) -> NDArray[np.float64]:
+        """Controls ``(B, N, 2)`` for observations ``(B, N, D)`` (or ``(N, 2)`` for ``(N, D)``).
+
+        :param obs: the observations (only their leading shape is used).
+        """
+        obs = np.asarray(obs)
+        if obs.ndim < 2 or obs.shape[-2] != self.n_agents:
+            raise ValueError(
+                f"obs: expected shape (B, {self.n_agents}, D) or ({self.n_agents}, D), "
+                f"got {obs.shape}"
+            )
+        return self.rng.uniform(self.u_low, self.u_high, size=(*obs.shape[:-1], 2))
+
+
+def resolve_policy(
+    spec: str | os.PathLike, scenario: Scenario, seed: int | None = None
+) -> tuple[Policy, str]:
+    """A joint policy from a spec: ``"expert"``, ``"expert:<name>"``, ``"random"`` or a directory.
+
+    :param spec: the spec (``"random"``: a :class:`RandomPolicy` seeded with ``seed``).
     :param scenario: the scenario (sizes, limits, the default expert).
+    :param seed: the seed of a random policy.
     :return: the callable ``(B, N, D) -> (B, N, 2)`` and a description.
     :raises ValueError: unknown expert or bad policy files.
     :raises FileNotFoundError: no such directory.
     """
     text = str(spec)
+    if text == "random":
+        return RandomPolicy(scenario, seed), "random"
     if text == "expert":
         return get_expert(scenario.expert, scenario), f"expert:{scenario.expert}"
     if text.startswith("expert:"):
@@ -148,6 +191,7 @@ def record_gif(
     seed: int = 0,
     fps: int | None = None,
     on_frame: Callable[[NDArray[np.uint8]], None] | None = None,
+    wrap: Callable[[Any], Any] | None = None,
 ) -> Path:
     """Render one episode of ``policy`` to an animated GIF.
 
@@ -157,6 +201,8 @@ def record_gif(
     :param seed: the episode's seed.
     :param fps: frames per second (default: the env's ``render_fps``).
     :param on_frame: optional callback per frame.
+    :param wrap: optional ``env -> wrapped env`` (e.g. a :class:`shield.wrapper.ShieldWrapper`,
+        whose frames show the RBPOAs).
     :return: the path.
     """
     from PIL import Image
@@ -164,6 +210,8 @@ def record_gif(
     from rebar_env.env import parallel_env
 
     env = parallel_env(scenario, render_mode="rgb_array")
+    if wrap is not None:
+        env = wrap(env)
     try:
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]

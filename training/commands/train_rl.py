@@ -1,4 +1,11 @@
-"""``rebar train-rl``: PPO (SB3) with a ReLU actor, exported in the verifier's format."""
+"""``rebar train-rl``: PPO (SB3) with a ReLU actor, exported in the verifier's format.
+
+With ``--shield cert.json`` PPO trains with the runtime shield in the loop
+(:func:`training.shielded.train_rl_shielded`): the shield statistics go to the SB3 log under
+``shield/...`` (``<out>/progress.csv``) and to ``summary.json``. PPO's buffer holds the action
+the policy *proposed* (sampled), not the one the shield applied: the likelihood ratio of PPO is
+only valid for actions drawn from the policy; the override is part of the environment.
+"""
 
 from __future__ import annotations
 
@@ -32,6 +39,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--eval-episodes", type=int, default=100, help="evaluation episodes after training"
     )
+    parser.add_argument(
+        "--shield",
+        default=None,
+        metavar="CERT",
+        help="train with the runtime shield in the loop (certificate of the backup policies). "
+        "PPO's buffer keeps the PROPOSED (sampled) action, not the applied one: PPO's "
+        "likelihood ratio is only valid for the action the policy sampled; the override is "
+        "the environment's business (it shows in the next state and the reward)",
+    )
+    parser.add_argument(
+        "--shield-mode",
+        choices=("shield", "flag"),
+        default="shield",
+        help="with --shield: 'shield' overrides unsafe actions (default), 'flag' only reports",
+    )
+    parser.add_argument(
+        "--intervention-penalty",
+        type=float,
+        default=0.0,
+        help="with --shield: subtracted from an agent's reward on steps it was overridden",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +78,31 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=args.progress,
     )
-    _, policies, summary = train_rl(scenario, config, out, init=init)
+    if args.shield:
+        from training.shielded import open_certificate, shielded_rollouts, train_rl_shielded
+
+        cert = open_certificate(args.shield, scenario)  # fail before building anything
+        _, policies, summary = train_rl_shielded(
+            scenario,
+            args.shield,
+            config,
+            out,
+            init=init,
+            mode=args.shield_mode,
+            intervention_penalty=args.intervention_penalty,
+        )
+    else:
+        _, policies, summary = train_rl(scenario, config, out, init=init)
+    if args.eval_episodes > 0 and args.shield:
+        summary["evaluation_shielded"] = shielded_rollouts(
+            scenario,
+            policies,
+            cert,
+            "shield",
+            args.eval_episodes,
+            seed=args.seed + 1,
+            progress=args.progress,
+        )
     if args.eval_episodes > 0:
         summary["evaluation"] = evaluate(
             scenario,
@@ -70,5 +122,17 @@ def run(args: argparse.Namespace) -> int:
     ev = summary.get("evaluation")
     if ev:
         rows += [(k, ev[k]) for k in ("goal_reach_rate", "collision_rate", "mean_return")]
+    sh = summary.get("shield")
+    if sh:
+        rows += [
+            ("shield (training) intervention rate", sh["intervention_rate"]),
+            ("shield (training) certified fraction", sh["certified_fraction"]),
+        ]
+    ev = summary.get("evaluation_shielded")
+    if ev:
+        rows += [
+            (f"shielded {k}", ev[k])
+            for k in ("goal_reach_rate", "collision_rate", "intervention_rate")
+        ]
     print(table(rows, "rebar train-rl"))
     return 0
