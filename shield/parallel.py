@@ -439,7 +439,31 @@ class _Context:
     options: VerifyOptions
 
 
+_banner_done = False
+
+
+def _swallow_highs_banner() -> None:
+    """Construct one ``Highs`` with stdout closed, once per process: HiGHS prints its banner at
+    the first construction (in C++, before any option can be set), once per worker otherwise."""
+    global _banner_done
+    if _banner_done:
+        return
+    _banner_done = True
+    import highspy
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _solve(ctx: _Context, i: int, j: int, progress: Callable[[int], Any] | None) -> dict:
+    _swallow_highs_banner()
     res = verify_pair(
         ctx.system, ctx.networks, i, j, ctx.directions, progress=progress,
         **ctx.options.verify_kwargs(),
