@@ -19,6 +19,9 @@ from rebar_env.system import MultiAgentSystem
 
 __all__ = ["Expert", "IntegratorModel", "detect_integrators"]
 
+DOUBLE_INTEGRATOR_VELOCITY_MARGIN = 0.1
+"""Fraction of the velocity half-range a double-integrator expert keeps clear of the boundary."""
+
 _TOL = 1e-9
 
 
@@ -170,7 +173,8 @@ class Expert:
 
         Single integrators: ``g U`` (and the velocity domain, if the control is recorded there).
         Double integrators: ``v + dt U`` intersected with the velocity domain shrunk by the
-        velocity noise, so the true next velocity stays in X; when the two are disjoint, the point
+        velocity noise and by :data:`DOUBLE_INTEGRATOR_VELOCITY_MARGIN` of its half-width, so the
+        true next velocity stays strictly inside X; when the two are disjoint, the point
         of ``v + dt U`` nearest the domain.
 
         :param agents: ``(M,)`` agent indices.
@@ -191,9 +195,12 @@ class Expert:
             ulo, uhi, np.where(h > 0, vlo / safe_h, -np.inf), np.where(h > 0, vhi / safe_h, np.inf)
         )
         s_lo, s_hi = g * s_lo, g * s_hi
-        # double integrator: v + dt u
+        # double integrator: v + dt u, inside the velocity domain less a margin, so a learner
+        # that imitates this expert with a small error still keeps its true velocity strictly
+        # inside X (a measurement on the boundary of X says little: it may have been clipped)
+        keep = DOUBLE_INTEGRATOR_VELOCITY_MARGIN * (vhi - vlo) / 2.0
         r_lo, r_hi = v + g * ulo, v + g * uhi
-        d_lo, d_hi = _box_intersection(r_lo, r_hi, vlo, vhi)
+        d_lo, d_hi = _box_intersection(r_lo, r_hi, vlo + keep, vhi - keep)
         lo = np.where(double, d_lo, s_lo)
         hi = np.where(double, d_hi, s_hi)
         return lo, hi
