@@ -48,23 +48,24 @@ class DemoConfig:
 
     scenario: str = "rvo-pair-di"
     """The two-agent scenario to train and verify."""
-    samples: int = 300_000
+    samples: int = 500_000
     """Uniform-in-X expert samples for behavior cloning."""
-    rollout_episodes: int = 300
+    rollout_episodes: int = 2000
     """Expert episodes whose visited states are added to the data."""
-    hidden: tuple[int, ...] = (10, 10)
-    """Hidden ReLU layer widths of each agent's policy."""
-    epochs: int = 25
+    hidden: tuple[int, ...] = (8, 8)
+    """Hidden ReLU layer widths of each agent's policy ([8, 8] imitates RVO collision-free here
+    and its MILPs finish within the time limit; [10, 10] roughly doubles the verification)."""
+    epochs: int = 40
     """Maximum behavior-cloning epochs (early stopping may end sooner)."""
     batch_size: int = 2048
     """Behavior-cloning minibatch size."""
     eval_episodes: int = 500
     """Batched evaluation episodes of the expert and of the clone."""
-    directions: int = 16
+    directions: int = 20
     """RBPOA facet directions, evenly spaced from (1, 0)."""
     steps: int = 3
     """Backward steps of the multi-step RBPOA (step 1 is the one-step RBPOA)."""
-    time_limit: float = 3.0
+    time_limit: float = 2.5
     """Seconds per MILP (a stopped MILP keeps a sound, looser offset)."""
     rbpua_samples: int = 400_000
     """Sampled joint states per step for the RBPUA."""
@@ -78,9 +79,10 @@ FULL = DemoConfig()
 """The sizes of ``rebar demo`` (about 3-5 minutes on a 2-core machine)."""
 
 QUICK = DemoConfig(
-    samples=20_000,
-    rollout_episodes=20,
-    epochs=4,
+    samples=30_000,
+    rollout_episodes=50,
+    epochs=10,
+    batch_size=512,
     eval_episodes=50,
     directions=8,
     steps=3,
@@ -132,7 +134,7 @@ class _Run:
             raise
         except DemoStageError:
             raise
-        except Exception as err:  # noqa: BLE001 - re-raised with the stage's name
+        except Exception as err:  # re-raised with the stage's name
             self.write(failed_stage=name, error=f"{type(err).__name__}: {err}")
             raise DemoStageError(name, err) from err
         self.timings[name] = time.perf_counter() - t0
@@ -503,6 +505,19 @@ def _write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
 
 
 # -- the pipeline -------------------------------------------------------------------------------
+ARTEFACTS = ("summary.json", "certificate.json", "rbpoa.png", "episode.gif", "episode-shield.gif",
+             "policies/agent_*.npz", "policies/agent_*.json", "policies/summary.json")  # fmt: skip
+"""What a demo run writes inside its folder (a new run first removes these, and only these, so a
+failed rerun never leaves a certificate of other policies beside the new ones)."""
+
+
+def _remove_previous(out: Path) -> None:
+    for pattern in ARTEFACTS:
+        for path in out.glob(pattern):
+            if path.is_file():
+                path.unlink()
+
+
 def run_demo(
     out_dir: str | os.PathLike = "rebar-demo",
     quick: bool = False,
@@ -526,6 +541,7 @@ def run_demo(
     cfg = config or (QUICK if quick else FULL)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _remove_previous(out)
     run = _Run(out=out, config=cfg, seed=int(seed), progress=progress)
     run.summary = {
         "demo": "quick" if cfg == QUICK else ("full" if cfg == FULL else "custom"),

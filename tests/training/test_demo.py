@@ -115,6 +115,8 @@ def test_quick_demo_summary_figures(quick_run):
 def test_failed_stage_is_named_and_finished_stages_stay(tmp_path):
     cfg = with_overrides(QUICK, samples=2000, rollout_episodes=2, epochs=1)
     bad = type(cfg)(**{**cfg.__dict__, "time_limit": -1.0})  # only the verifier refuses it
+    (tmp_path / "certificate.json").write_text("{}")  # a previous run's, for other policies
+    (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(DemoStageError, match="'verify'") as info:
         run_demo(tmp_path, config=bad, progress=False)
     assert info.value.stage == "verify"
@@ -123,6 +125,7 @@ def test_failed_stage_is_named_and_finished_stages_stay(tmp_path):
     assert s["completed_stages"] == ["setup", "data", "train"]
     assert (tmp_path / "policies" / "agent_0.npz").is_file()
     assert not (tmp_path / "certificate.json").exists()
+    assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
 def test_cli_rejects_bad_sizes(tmp_path, capsys):
