@@ -32,6 +32,7 @@ import highspy
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.bounds import (
     BOUND_ABS_TOL,
@@ -49,9 +50,11 @@ __all__ = [
     "LayerBounds",
     "PairModel",
     "Region",
+    "check_pair_networks",
     "full_region",
     "interval_pair_bounds",
     "measurement_box",
+    "measurement_domain",
     "new_highs",
     "noise_radius",
     "tighten_bounds",
@@ -61,6 +64,139 @@ INF = highspy.kHighsInf
 _TINY = 1e-9
 LayerBounds = list[tuple[NDArray[np.float64], NDArray[np.float64]]]
 """Pre-activation bounds ``[(l_0, u_0), ..., (l_L, u_L)]`` of one network (last = raw output)."""
+
+
+FLOAT32_REL_SLACK = 2.0**-23
+"""Relative widening of the noise box for the float32 rounding of observations (twice 2^-24)."""
+_FLOAT32_ABS_SLACK = 2.0**-126
+"""Absolute widening: covers the rounding of values in float32's subnormal range."""
+
+
+def _float32_exact(x: NDArray[np.float64]) -> NDArray[np.bool_]:
+    return np.asarray(x, np.float64).astype(np.float32).astype(np.float64) == x
+
+
+def noise_radius(system: MultiAgentSystem) -> NDArray[np.float64]:
+    """Per joint-state component, the modelled bound on ``|y - s|`` (the policy's input ``y``).
+
+    The environment's policies see ``float32(clip(s + e, X))``: the float64 measurement rounded to
+    float32, which lies up to ``2^-24 |v|`` from ``v = clip(s + e, X)``. Since ``|v| <=
+    max(|x_low|, |x_high|)``, the radius is ``eps + 2^-23 max(|x_low|, |x_high|) + 2^-126``
+    (twice the rounding error, plus float32's subnormal spacing), also where ``eps = 0``.
+    """
+    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+    return (
+        system.eps.reshape(-1)
+        + FLOAT32_REL_SLACK * np.maximum(np.abs(lo), np.abs(hi))
+        + _FLOAT32_ABS_SLACK
+    )
+
+
+def measurement_domain(system: MultiAgentSystem) -> tuple[NDArray, NDArray]:
+    """The box the policy input ``y`` lies in: X, widened where a bound is not float32-exact.
+
+    Rounding to nearest is monotone, so ``float32(v)`` of ``v`` in ``[a, b]`` lies in
+    ``[float32(a), float32(b)]``; that is ``[a, b]`` itself when ``a`` and ``b`` are float32
+    numbers (as in every scenario), and within the rounding slack of it otherwise.
+    """
+    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+    slack = noise_radius(system) - system.eps.reshape(-1)
+    return (
+        np.where(_float32_exact(lo), lo, lo - slack),
+        np.where(_float32_exact(hi), hi, hi + slack),
+    )
+
+
+def measurement_box(
+    system: MultiAgentSystem, region: Region | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The box of policy inputs ``y`` for true states in ``region`` (default: all of X):
+    ``[s_low - r, s_high + r]`` (``r`` = :func:`noise_radius`) within :func:`measurement_domain`."""
+    lo, hi = measurement_domain(system)
+    if region is None:
+        return lo, hi
+    r = noise_radius(system)
+    return np.maximum(lo, region.s_low - r), np.minimum(hi, region.s_high + r)
+
+
+@dataclass(frozen=True, eq=False)
+class Region:
+    """A cell of the search: a box of true joint states and a box of relative positions.
+
+    The model restricted to a region keeps only the states with ``s`` in ``[s_low, s_high]`` and
+    ``p_j - p_i`` in ``[rel_low, rel_high]``; regions that cover X (with the relative box of every
+    state that can reach the target, :func:`full_region`) give minima whose smallest is the
+    minimum over X.
+
+    :param s_low: ``(N * 4,)`` lower corner of the true joint state.
+    :param s_high: ``(N * 4,)`` upper corner.
+    :param rel_low: ``(2,)`` lower corner of ``p_j - p_i`` at time t.
+    :param rel_high: ``(2,)`` upper corner.
+    """
+
+    s_low: NDArray[np.float64]
+    s_high: NDArray[np.float64]
+    rel_low: NDArray[np.float64]
+    rel_high: NDArray[np.float64]
+
+    def tightened(self, i: int, j: int, nx: int) -> Region | None:
+        """The same set with the position boxes of ``i``, ``j`` and the relative box made
+        consistent (``p_j in p_i + rel``); ``None`` if the region is empty."""
+        s_lo, s_hi = self.s_low.copy(), self.s_high.copy()
+        r_lo, r_hi = self.rel_low.copy(), self.rel_high.copy()
+        pi, pj = slice(i * nx, i * nx + 2), slice(j * nx, j * nx + 2)
+        for _ in range(2):
+            r_lo = np.maximum(r_lo, s_lo[pj] - s_hi[pi])
+            r_hi = np.minimum(r_hi, s_hi[pj] - s_lo[pi])
+            s_lo[pj] = np.maximum(s_lo[pj], s_lo[pi] + r_lo)
+            s_hi[pj] = np.minimum(s_hi[pj], s_hi[pi] + r_hi)
+            s_lo[pi] = np.maximum(s_lo[pi], s_lo[pj] - r_hi)
+            s_hi[pi] = np.minimum(s_hi[pi], s_hi[pj] - r_lo)
+        if np.any(s_lo > s_hi) or np.any(r_lo > r_hi):
+            return None
+        return Region(s_lo, s_hi, r_lo, r_hi)
+
+
+def full_region(
+    system: MultiAgentSystem,
+    i: int,
+    j: int,
+    target: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+) -> Region | None:
+    """X, with the relative position bounded by the states that can reach the target at all.
+
+    One step moves ``p_a`` by ``(A_a - I) s_a + B_a u_a + c_a`` (position rows), whose interval
+    over ``s_a`` in X, ``u_a`` in U is ``[m_a, M_a]``; a next relative position in the target's
+    bounding box ``[t_lo, t_hi]`` then needs ``p_j - p_i`` in ``[t_lo - M_j + m_i, t_hi - m_j +
+    M_i]`` (a valid constraint: it removes no feasible state). ``None`` when that box misses X.
+    """
+    nx = system.state_dim
+    s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
+    rel_lo, rel_hi = np.full(2, -np.inf), np.full(2, np.inf)
+    if target is not None and len(np.asarray(target[1])):
+        H, d = np.asarray(target[0], float), np.asarray(target[1], float)
+        box = _polygon_bbox(H, d)
+        if box is not None:
+            disp = {}
+            for a in (i, j):
+                M = np.hstack([system.A[a][:2] - np.eye(nx)[:2], system.B[a][:2]])
+                lo = np.concatenate([system.x_low[a], system.u_low[a]])
+                hi = np.concatenate([system.x_high[a], system.u_high[a]])
+                disp[a] = affine_bounds(M, system.c[a][:2], lo, hi)
+            rel_lo = box[0] - disp[j][1] + disp[i][0]
+            rel_hi = box[1] - disp[j][0] + disp[i][1]
+            rel_lo, rel_hi = widen(rel_lo, rel_hi, 1e-9, 1e-9)
+    return Region(s_lo, s_hi, rel_lo, rel_hi).tightened(i, j, nx)
+
+
+def _polygon_bbox(H: NDArray, d: NDArray) -> tuple[NDArray, NDArray] | None:
+    """Bounding box of ``{p : H p <= d}`` from its vertices, widened by ``1e-9 (1 + |v|)`` for the
+    rounding of the vertex computation (``None`` if it is not a bounded polygon with interior)."""
+    try:
+        v = Polygon(H, d).vertices
+    except ValueError:
+        return None
+    return widen(v.min(axis=0), v.max(axis=0), 1e-9, 1e-9)
 
 
 class _Builder:
@@ -193,6 +329,8 @@ class PairModel:
         :func:`interval_pair_bounds` or :func:`tighten_bounds`).
     :param next_state_in_domain: also constrain the next states of ``i`` and ``j`` to X.
     :param relax: drop integrality (the LP relaxation used by OBBT).
+    :param region: restrict the true state to a cell (:class:`Region`, also bounding ``p_j - p_i``
+        by rows); ``None``: all of X. ``bounds`` must be valid over the region.
     :param _released_noise_bug: tests only: bound the noise to ``[0, eps]`` like the paper's
         released code (unsound), to show that the falsification test can fail.
     """
@@ -208,23 +346,32 @@ class PairModel:
         *,
         next_state_in_domain: bool = False,
         relax: bool = False,
+        region: Region | None = None,
         _released_noise_bug: bool = False,
     ) -> None:
         n = system.n_agents
         nx = system.state_dim
         self.system, self.i, self.j = system, i, j
         b = _Builder()
-        x_lo, x_hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
-        eps = system.eps.reshape(-1)
-        self.s = b.cols(x_lo, x_hi)
+        self.region = region
+        if region is None:
+            s_lo, s_hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+        else:
+            s_lo, s_hi = region.s_low, region.s_high
+        r = noise_radius(system)
+        y_lo, y_hi = measurement_box(system, region)
+        self.s = b.cols(s_lo, s_hi)
         n_meas = 1 if system.measurement == "shared" else 2
         self.y: list[NDArray[np.int64]] = []
         eye = np.eye(n * nx)
-        noise_lo = np.zeros_like(eps) if _released_noise_bug else -eps
+        noise_lo = np.zeros_like(r) if _released_noise_bug else -r
         for _ in range(n_meas):
-            y = b.cols(x_lo, x_hi)
-            b.rows(noise_lo, eps, (y, eye), (self.s, -eye))
+            y = b.cols(y_lo, y_hi)
+            b.rows(noise_lo, r, (y, eye), (self.s, -eye))
             self.y.append(y)
+        if region is not None:  # rel_low <= p_j - p_i <= rel_high (infinite sides are no-ops)
+            pij = np.concatenate([self.s[j * nx : j * nx + 2], self.s[i * nx : i * nx + 2]])
+            b.rows(region.rel_low, region.rel_high, (pij, np.hstack([np.eye(2), -np.eye(2)])))
         self.nets: dict[int, _NetCols] = {}
         for slot, agent in enumerate((i, j)):
             y = self.y[min(slot, n_meas - 1)]
@@ -237,8 +384,8 @@ class PairModel:
             A, B, c = system.A[agent], system.B[agent], system.c[agent]
             s_a = self.s[agent * nx : (agent + 1) * nx]
             u_a = self.nets[agent].u
-            box_lo = np.concatenate([system.x_low[agent], self.nets[agent].u_lo])
-            box_hi = np.concatenate([system.x_high[agent], self.nets[agent].u_hi])
+            box_lo = np.concatenate([s_lo[agent * nx : (agent + 1) * nx], self.nets[agent].u_lo])
+            box_hi = np.concatenate([s_hi[agent * nx : (agent + 1) * nx], self.nets[agent].u_hi])
             nlo, nhi = affine_bounds(np.hstack([A, B]), c, box_lo, box_hi)
             if next_state_in_domain:
                 nlo = np.maximum(nlo, system.x_low[agent])
@@ -360,10 +507,27 @@ class PairModel:
 
 
 def interval_pair_bounds(
-    system: MultiAgentSystem, networks: Sequence[ReLUNetwork], i: int, j: int
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    region: Region | None = None,
 ) -> dict[int, LayerBounds]:
-    """Interval-arithmetic pre-activation bounds of the policies of ``i`` and ``j`` over y in X."""
-    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+    """Interval-arithmetic pre-activation bounds of the policies of ``i`` and ``j`` over the
+    policy inputs of ``region`` (:func:`measurement_box`; default: all of X)."""
+    check_pair_networks(system, networks, i, j)
+    lo, hi = measurement_box(system, region)
+    return {
+        a: interval_bounds(networks[a].weights, networks[a].biases, lo, hi) for a in (i, j)
+    }
+
+
+def check_pair_networks(
+    system: MultiAgentSystem, networks: Sequence[ReLUNetwork], i: int, j: int
+) -> None:
+    """Raise ``ValueError`` (naming the agent and file) if a policy of ``i``/``j`` does not take
+    the joint state or does not give a control."""
+    lo = system.x_low.reshape(-1)
     for agent in (i, j):
         if networks[agent].input_dim != lo.shape[0]:
             raise ValueError(
@@ -375,9 +539,6 @@ def interval_pair_bounds(
                 f"networks[{agent}] ({networks[agent].source}): gives "
                 f"{networks[agent].output_dim} outputs, the control has {system.control_dim}"
             )
-    return {
-        a: interval_bounds(networks[a].weights, networks[a].biases, lo, hi) for a in (i, j)
-    }
 
 
 @dataclass
@@ -412,6 +573,8 @@ def tighten_bounds(
     bounds: dict[int, LayerBounds] | None = None,
     *,
     next_state_in_domain: bool = False,
+    region: Region | None = None,
+    rounds: int = 1,
     _released_noise_bug: bool = False,
 ) -> tuple[dict[int, LayerBounds], TighteningReport]:
     """Optimisation-based bound tightening over the LP relaxation of the whole pair model.
@@ -421,23 +584,29 @@ def tighten_bounds(
     with the current bounds (earlier layers already tightened, the target included). Each new
     bound is the rigorous weak-duality bound of :func:`shield.bounds.safe_lp_lower_bound` evaluated
     at HiGHS's duals (both sign conventions tried; any multiplier gives a valid bound), widened by
-    ``BOUND_ABS_TOL + BOUND_REL_TOL * |b|``, and only ever replaces a looser bound.
+    ``BOUND_ABS_TOL + BOUND_REL_TOL * |b|``, and only ever replaces a looser bound. Neurons that
+    are always inactive are skipped (they feed nothing forward). ``rounds > 1`` repeats the sweep:
+    the later layers' tighter bounds tighten the relaxation the earlier layers are bounded over.
 
+    :param region: restrict the model to a cell (:class:`Region`); ``bounds`` must hold there.
+    :param rounds: number of sweeps over the layers.
     :return: the tightened bounds and a :class:`TighteningReport`. ``report.infeasible`` means the
         LP relaxation is infeasible (the MILP will be too); the bounds are then left as they were.
     """
     t0 = time.perf_counter()
     if bounds is None:
-        bounds = interval_pair_bounds(system, networks, i, j)
+        bounds = interval_pair_bounds(system, networks, i, j, region)
     bounds = {a: list(v) for a, v in bounds.items()}
     report = TighteningReport()
     kwargs = dict(
-        next_state_in_domain=next_state_in_domain, _released_noise_bug=_released_noise_bug
+        next_state_in_domain=next_state_in_domain,
+        region=region,
+        _released_noise_bug=_released_noise_bug,
     )
     report.binaries_before = PairModel(system, networks, i, j, target, bounds, **kwargs).n_binaries
     depth = max(len(networks[a].weights) for a in (i, j))
     h = new_highs()
-    for k in range(depth):
+    for k in [k for _ in range(max(1, int(rounds))) for k in range(depth)]:
         model = PairModel(system, networks, i, j, target, bounds, relax=True, **kwargs)
         model.attach(h)
         a = model.arrays
@@ -449,7 +618,10 @@ def tighten_bounds(
             cols = net_cols.z[k] if k < len(net_cols.z) else net_cols.v
             lo, hi = bounds[agent][k]
             lo, hi = lo.copy(), hi.copy()
+            hidden = k < len(networks[agent].weights) - 1
             for n_idx, col in enumerate(cols):
+                if hidden and hi[n_idx] <= 0.0:
+                    continue  # always inactive: its bounds matter to nothing
                 for sense in (1.0, -1.0):
                     h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([sense]))
                     h.run()

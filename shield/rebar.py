@@ -25,14 +25,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import highspy
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
-from shield.milp import PairModel, interval_pair_bounds, new_highs, tighten_bounds
+from shield.milp import (
+    PairModel,
+    check_pair_networks,
+    full_region,
+    interval_pair_bounds,
+    tighten_bounds,
+)
 from shield.network import ReLUNetwork
+from shield.search import solve_directions
 
 __all__ = [
     "PairResult",
@@ -113,7 +119,8 @@ class StepResult:
     :param status: per direction: ``"optimal"``, ``"time_limit"`` or ``"infeasible"``.
     :param verified_safe: the RBPOA lies inside the collision set.
     :param binaries: binaries of the MILP (after OBBT); ``binaries_interval`` before OBBT.
-    :param seconds: wall time per phase (``build``, ``obbt``, ``milp`` per direction).
+    :param seconds: wall time per phase (``build``, ``obbt``, ``milp`` per direction;
+        ``seconds_wall_milp`` is the wall time of all MILPs, less than their sum with workers).
     :param witnesses: per direction, the best state found ``(s, [y, ...])``: a true joint state
         ``s`` (shape ``(N, 4)``) and its measurement(s) that reach the target, i.e. a worst case
         for that facet (``y = clip(s + e, X)`` with ``e = y - s``); ``None`` if none was found.
@@ -135,6 +142,7 @@ class StepResult:
     witnesses: list[tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None] = field(
         default_factory=list
     )
+    seconds_wall_milp: float = 0.0
 
     @property
     def polygon(self) -> Polygon | None:
@@ -159,6 +167,7 @@ class StepResult:
                 "seconds_obbt": float(self.seconds_obbt),
                 "seconds_milp": [float(t) for t in self.seconds_milp],
                 "nodes": [int(n) for n in self.nodes],
+                "seconds_wall_milp": float(self.seconds_wall_milp),
             },
         }
 
@@ -219,106 +228,96 @@ def _solve_step(
     mip_rel_gap: float,
     mip_abs_gap: float,
     obbt: bool,
+    obbt_rounds: int,
+    relative_box: bool,
+    workers: int,
     progress: Callable[[int], Any] | None,
     _released_noise_bug: bool,
 ) -> StepResult:
     kw = dict(next_state_in_domain=next_state_in_domain, _released_noise_bug=_released_noise_bug)
-    t0 = time.perf_counter()
-    bounds = interval_pair_bounds(system, networks, i, j)
-    n_interval = PairModel(system, networks, i, j, target, bounds, **kw).n_binaries
-    obbt_lps = 0
-    if obbt:
-        bounds, report = tighten_bounds(system, networks, i, j, target, bounds, **kw)
-        obbt_lps = report.lps
-    t1 = time.perf_counter()
-    model = PairModel(system, networks, i, j, target, bounds, **kw)
     options: dict[str, Any] = {"mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap}
     if time_limit is not None:
         if not np.isfinite(time_limit) or time_limit <= 0:
             raise ValueError(f"time_limit: must be positive seconds, got {time_limit!r}")
         options["time_limit"] = float(time_limit)
-    h = new_highs(**options)
-    model.attach(h)
-    cols = model.objective_columns().astype(np.int32)
+    t0 = time.perf_counter()
+    check_pair_networks(system, networks, i, j)
+    region = full_region(system, i, j, target) if relative_box else None
+    if relative_box and region is None:
+        # no state of X can reach the target (the relative box misses X): empty
+        if progress is not None:
+            progress(len(D))
+        return StepResult(D.copy(), [None] * len(D), True, [STATUS_INFEASIBLE] * len(D), True)
+    bounds = interval_pair_bounds(system, networks, i, j, region)
+    n_interval = PairModel(system, networks, i, j, target, bounds, region=region, **kw).n_binaries
+    obbt_lps = 0
+    if obbt:
+        bounds, report = tighten_bounds(
+            system, networks, i, j, target, bounds, region=region, rounds=obbt_rounds, **kw
+        )
+        obbt_lps = report.lps
+    t1 = time.perf_counter()
+    outcomes, n_bin = solve_directions(
+        system, networks, i, j, target, bounds, D, options,
+        next_state_in_domain=next_state_in_domain, region=region, workers=workers,
+        progress=progress, _released_noise_bug=_released_noise_bug,
+    )  # fmt: skip
     t2 = time.perf_counter()
+    errors = [(k, o) for k, o in outcomes.items() if o.status.startswith("error:")]
+    if errors:
+        k, o = errors[0]
+        raise VerificationError(
+            f"pair ({i}, {j}), direction {k} {D[k].tolist()}: HiGHS ended with "
+            f"{o.status[6:]!r}; no sound offset"
+        )
+    infeasible = [k for k, o in outcomes.items() if o.status == STATUS_INFEASIBLE]
+    if infeasible and len(infeasible) < len(outcomes):
+        raise VerificationError(
+            f"pair ({i}, {j}): direction {infeasible[0]} infeasible while others were feasible "
+            "(the feasible set does not depend on the direction)"
+        )
+    empty = bool(infeasible)
     offsets: list[float | None] = []
     status: list[str] = []
     seconds: list[float] = []
     nodes: list[int] = []
     witnesses: list = []
-    prev: highspy.HighsSolution | None = None
-    empty = False
-    for k, c in enumerate(D):
-        if empty:  # same feasible set for every direction
-            witnesses.append(None)
+    for k in range(len(D)):
+        o = outcomes.get(k)
+        if empty or o is None:
             offsets.append(None)
             status.append(STATUS_INFEASIBLE)
-            seconds.append(0.0)
-            nodes.append(0)
-            if progress is not None:
+            seconds.append(0.0 if o is None else o.seconds)
+            nodes.append(0 if o is None else o.nodes)
+            witnesses.append(None)
+            if o is None and progress is not None:
                 progress(1)
             continue
-        ts = time.perf_counter()
-        h.changeColsCost(len(cols), cols, model.direction_cost(c))
-        if prev is not None:
-            h.setSolution(prev)  # warm start: the previous optimum is feasible here too
-        h.run()
-        ms = h.getModelStatus()
-        info = h.getInfo()
-        if ms == highspy.HighsModelStatus.kInfeasible:
-            if k > 0:
-                raise VerificationError(
-                    f"pair ({i}, {j}): direction {k} infeasible after earlier directions were "
-                    "feasible (the feasible set does not depend on the direction)"
-                )
-            empty = True
-            witnesses.append(None)
-            offsets.append(None)
-            status.append(STATUS_INFEASIBLE)
-        elif ms in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kTimeLimit):
-            bound = float(info.mip_dual_bound)
-            if ms == highspy.HighsModelStatus.kOptimal and not np.isfinite(bound):
-                raise VerificationError(
-                    f"pair ({i}, {j}), direction {k}: optimal but the dual bound is {bound}"
-                )
-            offsets.append(bound - offset_margin(bound) if np.isfinite(bound) else None)
-            status.append(
-                STATUS_OPTIMAL if ms == highspy.HighsModelStatus.kOptimal else STATUS_TIME_LIMIT
-            )
-            if info.primal_solution_status == highspy.kSolutionStatusFeasible:
-                prev = h.getSolution()
-                x = np.asarray(prev.col_value)
-                witnesses.append(
-                    (
-                        x[model.s].reshape(system.n_agents, -1),
-                        [x[y].reshape(system.n_agents, -1) for y in model.y],
-                    )
-                )
-            else:
-                witnesses.append(None)
-        else:
+        bound = o.dual_bound
+        if o.status == STATUS_OPTIMAL and not np.isfinite(bound):
             raise VerificationError(
-                f"pair ({i}, {j}), direction {k} {c.tolist()}: HiGHS ended with "
-                f"{h.modelStatusToString(ms)!r}; no sound offset"
+                f"pair ({i}, {j}), direction {k}: optimal but the dual bound is {bound}"
             )
-        seconds.append(time.perf_counter() - ts)
-        nodes.append(int(info.mip_node_count))
-        if progress is not None:
-            progress(1)
+        offsets.append(bound - offset_margin(bound) if np.isfinite(bound) else None)
+        status.append(o.status)
+        seconds.append(o.seconds)
+        nodes.append(o.nodes)
+        witnesses.append(o.witness)
     return StepResult(
         directions=D.copy(),
         offsets=offsets,
         empty=empty,
         status=status,
         verified_safe=step_verified_safe(system.collision, D, offsets, empty),
-        binaries=model.n_binaries,
+        binaries=n_bin,
         binaries_interval=n_interval,
         obbt_lps=obbt_lps,
-        seconds_build=(t2 - t1),
+        seconds_build=0.0,
         seconds_obbt=(t1 - t0),
         seconds_milp=seconds,
         nodes=nodes,
         witnesses=witnesses,
+        seconds_wall_milp=(t2 - t1),
     )
 
 
@@ -336,6 +335,9 @@ def verify_pair(
     mip_rel_gap: float = MIP_REL_GAP,
     mip_abs_gap: float = MIP_ABS_GAP,
     obbt: bool = True,
+    obbt_rounds: int = 1,
+    relative_box: bool = True,
+    workers: int = 1,
     _released_noise_bug: bool = False,
 ) -> PairResult:
     """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
@@ -353,6 +355,11 @@ def verify_pair(
     :param mip_rel_gap: HiGHS relative gap (the offset is the dual bound whatever the gap).
     :param mip_abs_gap: HiGHS absolute gap.
     :param obbt: tighten the neuron bounds by LPs before the MILPs.
+    :param obbt_rounds: sweeps of the bound tightening over the layers.
+    :param relative_box: add the valid bound on ``p_j - p_i`` of the states that can reach the
+        target at all (:func:`shield.milp.full_region`) to the model and its bounds.
+    :param workers: processes for the MILPs of one step (:func:`shield.search.solve_directions`);
+        ``1`` solves them here. Offsets are dual bounds either way.
     :param _released_noise_bug: tests only: noise in ``[0, eps]`` (the released code's bug).
     """
     D = _check_inputs(system, networks, i, j, directions)
@@ -373,7 +380,8 @@ def verify_pair(
         res = _solve_step(
             system, networks, i, j, D, target,
             next_state_in_domain=next_state_in_domain, time_limit=time_limit,
-            mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, progress=progress,
+            mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, obbt_rounds=obbt_rounds,
+            relative_box=relative_box, workers=workers, progress=progress,
             _released_noise_bug=_released_noise_bug,
         )  # fmt: skip
         results.append(res)

@@ -1,0 +1,132 @@
+"""The float32 noise box, the relative-position box, regions, and MILPs over worker processes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rebar_env.geometry import unit_directions
+from rebar_env.scenarios import make_scenario
+from shield.milp import (
+    PairModel,
+    Region,
+    full_region,
+    interval_pair_bounds,
+    measurement_box,
+    noise_radius,
+)
+from shield.network import ReLUNetwork
+from shield.rbpua import rbpua_samples
+from shield.rebar import verify_pair
+
+from .test_encoding import _check_fixed_inputs, _random_nets
+
+
+def _small_nets(rng, n_in, n=2):
+    """Small random policies (6 and 4 hidden neurons): MILPs of a fraction of a second."""
+    nets = []
+    for _ in range(n):
+        sizes = (n_in, 6, 4, 2)
+        ws = [rng.normal(size=(o, i)) * 0.7 for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+        bs = [rng.normal(size=o) for o in sizes[1:]]
+        nets.append(ReLUNetwork(tuple(ws), tuple(bs)))
+    return nets
+
+
+@pytest.mark.parametrize("scenario", ["rvo-pair-si", "vector-field-10"])
+def test_float32_observation_inside_modelled_noise_box(scenario):
+    """What a policy sees, ``float32(clip(s + e, X))``, lies in the modelled box of y."""
+    system = make_scenario(scenario).system
+    rng = np.random.default_rng(0)
+    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+    eps = system.eps.reshape(-1)
+    n = 200_000
+    s = rng.uniform(lo, hi, size=(n, lo.size))
+    # noise at the extremes of the eps box half of the time (where the rounding shows)
+    e = rng.uniform(-1, 1, size=s.shape) * eps
+    e[: n // 2] = np.sign(e[: n // 2]) * eps
+    y = np.clip(s + e, lo, hi).astype(np.float32).astype(np.float64)
+    r = noise_radius(system)
+    y_lo, y_hi = measurement_box(system)
+    assert np.all(np.abs(y - s) <= r)
+    assert np.all((y >= y_lo) & (y <= y_hi))
+    # the widening is needed: the bare eps box misses some float32 observations
+    assert np.any(np.abs(y - s) > eps)
+    # and per cell: the box of a region holds the observations of its states
+    cell = Region(lo, (lo + hi) / 2, np.full(2, -np.inf), np.full(2, np.inf))
+    inside = np.all(s <= cell.s_high, axis=1)
+    c_lo, c_hi = measurement_box(system, cell)
+    assert np.all((y[inside] >= c_lo) & (y[inside] <= c_hi))
+
+
+def test_relative_box_keeps_every_state_that_reaches_the_target(reference):
+    """Sampled states whose next relative position is in the collision set lie in the box."""
+    from .conftest import reference_case
+
+    system, nets, _, _ = reference_case(reference, "double_integrator_epoch15")
+    region = full_region(system, 0, 1, (system.collision.H, system.collision.d))
+    pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(4))
+    assert len(pts) > 1000
+    assert np.all((pts >= region.rel_low) & (pts <= region.rel_high))
+    # the box is not vacuous: it is a strict part of the differences of positions in X
+    assert np.all(region.rel_high < 10.0) and np.all(region.rel_low > -10.0)
+    # and tight for arbitrary controls: bang-bang controls from the box's corner states reach it
+    s = np.zeros((1, 2, 4))
+    s[0, 0, :2], s[0, 1, :2] = 1.0, 1.0 + region.rel_high - 1e-6
+    s[0, 0, 2:], s[0, 1, 2:] = 1.0, -1.0
+    u = np.stack([system.u_high[0], system.u_low[1]])[None]
+    nxt = system.step(s, u)
+    assert system.collision.contains(nxt[:, 1, :2] - nxt[:, 0, :2], tol=1e-5).all()
+
+
+def test_region_tightened_is_consistent_and_detects_empty():
+    system = make_scenario("rvo-pair-si").system
+    root = full_region(system, 0, 1, (system.collision.H, system.collision.d))
+    s_lo, s_hi = root.s_low.copy(), root.s_high.copy()
+    s_lo[0:2], s_hi[0:2] = 0.0, 1.0  # agent 0 in [0, 1]^2
+    cell = Region(s_lo, s_hi, root.rel_low, root.rel_high).tightened(0, 1, 4)
+    assert cell is not None
+    np.testing.assert_allclose(cell.s_high[4:6], 1.0 + root.rel_high)  # p_1 <= p_0 + rel_high
+    s_lo[4:6], s_hi[4:6] = 9.0, 10.0  # agent 1 too far away to be within the relative box
+    assert Region(s_lo, s_hi, root.rel_low, root.rel_high).tightened(0, 1, 4) is None
+
+
+def test_encoding_in_a_region_matches_forward_passes():
+    """The region-restricted model still computes the networks exactly (fixed inputs)."""
+    rng = np.random.default_rng(5)
+    system = make_scenario("rvo-pair-di").system
+    nets = _random_nets(rng, system.joint_state_dim)
+    region = full_region(system, 0, 1, None)
+    bounds = interval_pair_bounds(system, nets, 0, 1, region)
+    model = PairModel(system, nets, 0, 1, None, bounds, region=region)
+    assert model.n_binaries > 0
+    _check_fixed_inputs(system, nets, rng, bounds=bounds)
+
+
+def test_workers_give_the_serial_offsets():
+    """Two worker processes and one process solve the same MILPs: offsets agree to the gap."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _small_nets(np.random.default_rng(8), system.joint_state_dim)
+    D = unit_directions(6)
+    serial = verify_pair(system, nets, 0, 1, D, workers=1)
+    calls = []
+    par = verify_pair(system, nets, 0, 1, D, workers=2, progress=calls.append)
+    assert sum(calls) == len(D)
+    a, b = serial.steps[0], par.steps[0]
+    assert a.status == b.status and not a.empty
+    np.testing.assert_allclose(np.array(a.offsets, float), np.array(b.offsets, float), atol=1e-5)
+    assert a.binaries == b.binaries
+
+
+def test_relative_box_does_not_change_offsets():
+    """The relative box is a valid constraint: the offsets with and without it agree."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _small_nets(np.random.default_rng(9), system.joint_state_dim)
+    D = unit_directions(5)
+    with_box = verify_pair(system, nets, 0, 1, D, relative_box=True)
+    without = verify_pair(system, nets, 0, 1, D, relative_box=False)
+    np.testing.assert_allclose(
+        np.array(with_box.steps[0].offsets, float),
+        np.array(without.steps[0].offsets, float),
+        atol=1e-5,
+    )
