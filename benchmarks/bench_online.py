@@ -1,21 +1,30 @@
-"""Online check speed: microseconds per pair and per env step, both backends, N = 2, 10, 50.
+"""Online check speed: microseconds per pair and per env step, both backends, N = 2, 10, 50;
+and the shielded env's steps/s beside the plain env's for N = 10 (flag and shield modes).
 
-The RBPOAs are synthetic (each pair's collision box grown by the largest one-step displacement,
-40 directions), which costs the check exactly what a real certificate of that size costs.
-Run: ``python benchmarks/bench_online.py [--json PATH]``. Figures are medians of repeats.
+The RBPOAs are synthetic (an L-inf box of radius 2.5 in 40 directions for every pair; the
+backup policies random [20, 20] ReLU nets), which costs the check and the shield exactly what a
+real certificate of that size costs; no verification is run. Run:
+``python benchmarks/bench_online.py [--json PATH]``. Figures are medians of repeats.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import tempfile
 import time
 
 import numpy as np
 
+import rebar_env
 from rebar_env import Polygon, make_scenario, unit_directions
+from shield.certificate import build_certificate, write_certificate
+from shield.network import ReLUNetwork, save_network
 from shield.online import OnlineChecker, PairSets
+from shield.rebar import step_verified_safe
+from shield.wrapper import ShieldWrapper
 
 
 def _checker(n_agents: int, directions: int = 40) -> tuple[OnlineChecker, object]:
@@ -69,6 +78,72 @@ def run(batch: int = 1000, repeats: int = 7) -> list[dict]:
     return rows
 
 
+def synthetic_certificate(n_agents: int, folder: str, directions: int = 40) -> str:
+    """A certificate file with box RBPOAs for every pair of ``circle-swap`` (timing only)."""
+    system = make_scenario("circle-swap", n_agents=n_agents).system
+    rng = np.random.default_rng(0)
+    d_in = system.joint_state_dim
+    nets, paths = [], []
+    for a in range(n_agents):
+        net = ReLUNetwork(
+            (rng.normal(size=(20, d_in)) * 0.1, rng.normal(size=(20, 20)) * 0.1,
+             rng.normal(size=(2, 20)) * 0.1),
+            (np.zeros(20), np.zeros(20), np.zeros(2)),
+        )  # fmt: skip
+        paths.append(str(save_network(net, os.path.join(folder, f"agent_{a}.npz"))))
+        nets.append(net)
+    dirs = unit_directions(directions)
+    offs = Polygon.box(2.5).support(dirs).tolist()
+    safe = step_verified_safe(system.collision, dirs, offs, False)
+    step = {"directions": dirs.tolist(), "offsets": offs, "empty": False,
+            "status": ["optimal"] * directions, "verified_safe": safe}  # fmt: skip
+    pairs = [
+        {"agents": [i, j], "steps": [step], "seconds": 0.0, "verified_safe": safe}
+        for i, j in system.pairs
+    ]
+    out = os.path.join(folder, "certificate.json")
+    write_certificate(out, build_certificate(system, nets, paths, dirs, pairs))
+    return out
+
+
+def _env_steps_per_second(env, n_steps: int, seed: int = 0) -> float:
+    rng = np.random.default_rng(seed)
+    actions = [{a: rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(64)]
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for k in range(n_steps):
+        if not env.agents:
+            env.reset()
+        env.step(actions[k % 64])
+    return n_steps / (time.perf_counter() - start)
+
+
+def run_shielded(n_agents: int = 10, n_steps: int = 3000, repeats: int = 5) -> dict:
+    """Steps/s of the plain env, and of the ShieldWrapper in flag and shield mode (interleaved)."""
+    rates: dict[str, list[float]] = {"plain": [], "flag": [], "shield": []}
+    with tempfile.TemporaryDirectory() as folder:
+        cert = synthetic_certificate(n_agents, folder)
+
+        def make():
+            return rebar_env.parallel_env("circle-swap", n_agents=n_agents)
+
+        for _ in range(repeats):
+            rates["plain"].append(_env_steps_per_second(make(), n_steps))
+            rates["flag"].append(_env_steps_per_second(ShieldWrapper(make(), cert), n_steps))
+            rates["shield"].append(
+                _env_steps_per_second(ShieldWrapper(make(), cert, mode="shield"), n_steps)
+            )
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    return {
+        "n_agents": n_agents,
+        "plain_steps_per_s": med["plain"],
+        "flag_steps_per_s": med["flag"],
+        "shield_steps_per_s": med["shield"],
+        "flag_ratio": med["flag"] / med["plain"],
+        "shield_ratio": med["shield"] / med["plain"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the figures to this file")
@@ -82,9 +157,15 @@ def main() -> None:
             f"{r['exact_us_per_step']:>9.1f} us {r['highs_us_per_pair']:>9.1f} us"
         )
     print("paper (Gurobi LP): 1400 us per pair")
+    shielded = run_shielded()
+    print(
+        f"N={shielded['n_agents']} env steps/s: plain {shielded['plain_steps_per_s']:.0f}, "
+        f"flag {shielded['flag_steps_per_s']:.0f} ({shielded['flag_ratio']:.2f}x), "
+        f"shield {shielded['shield_steps_per_s']:.0f} ({shielded['shield_ratio']:.2f}x)"
+    )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"online": rows}, f, indent=2)
+            json.dump({"online": rows, "shielded_env": shielded}, f, indent=2)
 
 
 if __name__ == "__main__":

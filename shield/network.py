@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ReLUNetwork", "load_network", "save_network"]
+__all__ = ["NetworkStack", "ReLUNetwork", "load_network", "save_network"]
 
 _KEY = re.compile(r"^([Wb])(\d+)$")
 
@@ -175,3 +175,37 @@ def save_network(net: ReLUNetwork, path: str | os.PathLike) -> Path:
         raise
     return path
 
+
+
+class NetworkStack:
+    """Several networks evaluated at once: ``(N, D)`` inputs (one per network) to ``(N, out)``.
+
+    Networks of one architecture are stacked into ``(N, out, in)`` arrays and run with one
+    batched product per layer; mixed architectures fall back to one call each.
+
+    :param networks: the networks, e.g. one policy per agent.
+    """
+
+    def __init__(self, networks: list[ReLUNetwork] | tuple[ReLUNetwork, ...]) -> None:
+        self.networks = list(networks)
+        if not self.networks:
+            raise ValueError("networks: need at least one")
+        shapes = {tuple(w.shape for w in net.weights) for net in self.networks}
+        self._stacked = len(shapes) == 1
+        if self._stacked:
+            depth = len(self.networks[0].weights)
+            self._w = [np.stack([n.weights[k] for n in self.networks]) for k in range(depth)]
+            self._b = [np.stack([n.biases[k] for n in self.networks]) for k in range(depth)]
+
+    def __call__(self, inputs: ArrayLike) -> NDArray[np.float64]:
+        """Network ``k`` applied to ``inputs[k]``; ``inputs`` is ``(N, D)``."""
+        x = np.asarray(inputs, dtype=np.float64)
+        if not self._stacked:
+            return np.stack([net(x[k]) for k, net in enumerate(self.networks)])
+        last = len(self._w) - 1
+        h = x
+        for k, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
+            h = np.matmul(w, h[..., None])[..., 0] + b
+            if k < last:
+                np.maximum(h, 0.0, out=h)
+        return h

@@ -42,6 +42,7 @@ from rebar_env.system import POSITION, MultiAgentSystem
 __all__ = ["CheckResult", "OnlineChecker", "PairSets", "BACKENDS", "pair_sets_from_certificate"]
 
 BACKENDS = ("exact", "highs")
+_AXES = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 DEFAULT_TOL = 1e-7
 
 
@@ -117,14 +118,15 @@ class OnlineChecker:
         self._pair_sets = list(pair_sets)
         k_max = max(len(d) for p in pair_sets for d in p.directions)
         n_pairs = len(pair_sets)
-        # Padded arrays (steps, P, K): padding facets have offset -inf and never separate.
-        self._dirs = np.zeros((self.n_steps, n_pairs, k_max, 2))
+        # Padded arrays (steps, P, K + 4): padding facets have offset -inf and never separate;
+        # the last four facets are the box axes with the RBPOA's extents as offsets, so the
+        # separating-axis test is one facet test (the box's normals are the axes).
+        n_facets = k_max + 4
+        self._dirs = np.zeros((self.n_steps, n_pairs, n_facets, 2))
         self._dirs[..., 0] = 1.0
-        self._offs = np.full((self.n_steps, n_pairs, k_max), -np.inf)
+        self._dirs[..., k_max:, :] = _AXES
+        self._offs = np.full((self.n_steps, n_pairs, n_facets), -np.inf)
         self._empty = np.zeros((self.n_steps, n_pairs), dtype=bool)
-        # Extents of each RBPOA along the box axes: (steps, P, 4) = min x, max x, min y, max y.
-        unbounded = np.array([-np.inf, np.inf, -np.inf, np.inf])
-        self._extent = np.tile(unbounded, (self.n_steps, n_pairs, 1))
         for p, sets in enumerate(pair_sets):
             for s in range(self.n_steps):
                 d = np.asarray(sets.directions[s], dtype=np.float64).reshape(-1, 2)
@@ -139,12 +141,20 @@ class OnlineChecker:
                 self._dirs[s, p, : len(d)] = d
                 self._offs[s, p, : len(o)] = o
                 self._empty[s, p] = bool(sets.empty[s])
-                if not sets.empty[s]:
-                    self._extent[s, p] = _extents(d, o)
+                if sets.empty[s]:
+                    self._offs[s, p, k_max] = np.inf  # nothing to meet: always separated
+                else:
+                    self._offs[s, p, k_max:] = _support_lp(d, o, _AXES)
         self._abs_dirs = np.abs(self._dirs)
+        self._dx, self._dy = self._dirs[..., 0], self._dirs[..., 1]  # (steps, P, K)
         eps_pos = system.eps[:, POSITION]
         self._radius = eps_pos[self._pi] + eps_pos[self._pj]  # (P, 2)
-        self._lo, self._hi, self._strict = _domain_test(system)
+        self._facet_threshold = self._thresholds(self._radius)
+        self._threshold_cache: dict[bytes, NDArray[np.float64]] = {}
+        lo, hi, strict = _domain_test(system)
+        # one strict test for both kinds: a non-strict bound moves out by one float
+        self._open_lo = np.where(strict, lo, np.nextafter(lo, -np.inf))
+        self._open_hi = np.where(strict, hi, np.nextafter(hi, np.inf))
         self._highs: dict[tuple[int, int], object] = {}
 
     # -- public -------------------------------------------------------------------------------
@@ -179,10 +189,8 @@ class OnlineChecker:
         if assume_in_domain:
             outside = np.zeros_like(hits)
         else:
-            inside = np.where(
-                self._strict, (x > self._lo) & (x < self._hi), (x >= self._lo) & (x <= self._hi)
-            )
-            joint_ok = np.all(inside, axis=(1, 2))
+            inside = (x > self._open_lo) & (x < self._open_hi)
+            joint_ok = inside.reshape(inside.shape[0], -1).all(axis=1)
             outside = np.repeat(~joint_ok[:, None], len(self.pairs), axis=1)
         certified = ~hits & ~outside
         return CheckResult(certified, outside, hits, list(self.pairs), time.perf_counter() - start)
@@ -229,22 +237,27 @@ class OnlineChecker:
         self, center: NDArray, steps: int, radius: NDArray | None = None
     ) -> NDArray[np.bool_]:
         hits = np.zeros(center.shape[:2], dtype=bool)
-        r = self._radius if radius is None else radius
+        if radius is None:
+            r, threshold = self._radius, self._facet_threshold
+        else:
+            r = radius
+            key = r.tobytes()
+            threshold = self._threshold_cache.get(key)
+            if threshold is None:
+                threshold = self._threshold_cache.setdefault(key, self._thresholds(r))
+        cx, cy = center[..., 0, None], center[..., 1, None]  # (B, P, 1)
         for s in range(steps):
-            # Facet k separates when the box's max of c . Delta is below the offset.
-            box_max = np.einsum("bpd,pkd->bpk", center, self._dirs[s]) + np.einsum(
-                "pkd,pd->pk", self._abs_dirs[s], r
-            )
-            sep_facet = np.any(box_max < self._offs[s] - self.tol, axis=-1)
-            ext = self._extent[s]
-            sep_axis = (
-                (center[..., 0] + r[:, 0] < ext[:, 0] - self.tol)
-                | (center[..., 0] - r[:, 0] > ext[:, 1] + self.tol)
-                | (center[..., 1] + r[:, 1] < ext[:, 2] - self.tol)
-                | (center[..., 1] - r[:, 1] > ext[:, 3] + self.tol)
-            )
-            hits |= ~(sep_facet | sep_axis | self._empty[s])
+            # Facet k separates when the box's max of c . Delta, c . center + |c| . r, is below
+            # the offset (minus tol): c . center < threshold = offset - tol - |c| . r.
+            hits |= ~(cx * self._dx[s] + cy * self._dy[s] < threshold[s]).any(axis=-1)
         return hits
+
+    def _thresholds(self, radius: NDArray) -> NDArray[np.float64]:
+        """``offset - tol - |c| . r`` per step, pair and facet, for box half-widths ``r``."""
+        box = self._abs_dirs[..., 0] * radius[..., 0, None] + self._abs_dirs[..., 1] * radius[
+            ..., 1, None
+        ]
+        return self._offs - self.tol - box
 
     def _intersects_highs(self, center: NDArray, steps: int) -> NDArray[np.bool_]:
         import highspy
@@ -273,7 +286,11 @@ class OnlineChecker:
     def _model(self, step: int, pair: int):
         key = (step, pair)
         if key not in self._highs:
-            self._highs[key] = _build_lp(self._dirs[step, pair], self._offs[step, pair])
+            sets = self._pair_sets[pair]  # the certificate's own facets, no added axes
+            self._highs[key] = _build_lp(
+                np.asarray(sets.directions[step], dtype=np.float64).reshape(-1, 2),
+                np.asarray(sets.offsets[step], dtype=np.float64).reshape(-1),
+            )
         return self._highs[key]
 
     # -- helpers ------------------------------------------------------------------------------
@@ -376,10 +393,3 @@ def _support_lp(directions: NDArray, offsets: NDArray, normals: NDArray) -> NDAr
         else:
             out[n] = -np.inf  # unbounded, or an empty RBPOA: no separation claimed from it
     return out
-
-
-def _extents(directions: NDArray, offsets: NDArray) -> NDArray[np.float64]:
-    """``[min x, max x, min y, max y]`` of ``{c_k . Delta >= o_k}`` (``+-inf`` if unbounded)."""
-    axes = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-    mins = _support_lp(directions, offsets, axes)
-    return np.array([mins[0], -mins[1], mins[2], -mins[3]])

@@ -646,8 +646,8 @@ def verify_pairs(
     :param directions: ``(K, 2)`` directions.
     :param pairs: the pairs to verify (``i < j``), any order.
     :param options: :class:`VerifyOptions` (default: the defaults).
-    :param backend: ``"serial"``, ``"process"`` (``spawn`` pool; one worker runs in this process
-        instead) or ``"ray"``.
+    :param backend: ``"serial"``, ``"process"`` (a ``spawn`` pool; with one worker or a single
+        pair to do, the work runs in this process instead) or ``"ray"``.
     :param workers: processes (default: all cores); with Ray, the CPUs of a cluster started here
         (ignored with ``address``).
     :param address: Ray cluster address (``"auto"``, ``"ray://host:10001"``, ...); default: use the
@@ -713,6 +713,9 @@ class RunReport:
     :param seconds: wall time of the run.
     :param backend: the backend used.
     :param workers: the workers used (``None``: Ray's choice).
+    :param cache_dir: the cache folder used (``None``: no cache).
+    :param notes: things the caller may want to print (a missing file to resume, a damaged
+        cache entry...).
     """
 
     certificate: dict

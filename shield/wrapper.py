@@ -44,7 +44,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import Certificate, check_policies, load_certificate
-from shield.network import ReLUNetwork, load_network
+from shield.network import NetworkStack, ReLUNetwork, load_network
 from shield.online import OnlineChecker, PairSets
 
 __all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
@@ -114,6 +114,7 @@ class ShieldWrapper(BaseParallelWrapper):
             raise ValueError(f"horizon: the certificate covers 1..{n_steps} steps, got {horizon}")
         self.backup = list(backup) if backup is not None else load_certified_policies(cert)
         check_policies(cert, self.backup)
+        self._backup_stack = NetworkStack(self.backup)
         self._collision = OnlineChecker(
             system,
             [
@@ -127,6 +128,10 @@ class ShieldWrapper(BaseParallelWrapper):
         a_pos = np.abs(system.A[:, POSITION, :])  # (N, 2, 4)
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self._next_radius = growth[self._pi] + growth[self._pj]
+        self._agent_pairs = [
+            [p for p, pair in enumerate(self.checker.pairs) if k in pair]
+            for k in range(system.n_agents)
+        ]
         self._totals: dict[str, float] = {}
         self._last_check: Any = None
 
@@ -206,14 +211,10 @@ class ShieldWrapper(BaseParallelWrapper):
         )
 
     def _backup_actions(self) -> NDArray[np.float64]:
-        base = self.env.unwrapped
-        measured = base.measured_state  # (M, N, 4)
-        n = base.system.n_agents
-        out = np.empty((n, 2))
-        for k, net in enumerate(self.backup):
-            y = measured[k if measured.shape[0] > 1 else 0].reshape(-1)
-            out[k] = net(y)
-        return self._system.clip_control(out)
+        measured = self.env.unwrapped.measured_state  # (M, N, 4): M = 1 shared, N independent
+        n = self._system.n_agents
+        inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
+        return self._system.clip_control(self._backup_stack(inputs))
 
     def _predicted_unsafe(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
         """Pairs whose predicted next relative-position box meets the collision set or RBPOA."""
@@ -228,13 +229,19 @@ class ShieldWrapper(BaseParallelWrapper):
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         system = self._system
         y = self._measurement()
-        proposed = system.clip_control(np.nan_to_num(proposed, nan=0.0))
-        backup = self._backup_actions()
+        if not np.isfinite(proposed).all():
+            bad = int(np.argwhere(~np.isfinite(proposed).all(axis=1))[0, 0])
+            agent = self.env.unwrapped.possible_agents[bad]
+            raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
+        proposed = system.clip_control(proposed)
         certified_now = self._last_check.certified[0]
         n = system.n_agents
         if self._last_check.outside_domain[0].any():
             # The measurement no longer bounds the true state: nothing can be predicted.
-            return backup, np.ones(n, dtype=bool), "outside_domain"
+            return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
+        if not self._predicted_unsafe(y, proposed).any():
+            return proposed, np.zeros(n, dtype=bool), None  # the common case: no backup needed
+        backup = self._backup_actions()
         switched = np.zeros(n, dtype=bool)
         while True:
             u = np.where(switched[:, None], backup, proposed)
@@ -252,27 +259,33 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def _annotate(self, infos, proposed, applied, switched, event):
         check = self._last_check
-        base = self.env.unwrapped
-        agents = base.possible_agents
         pairs = self.checker.pairs
-        uncertified = [pairs[p] for p in np.flatnonzero(~check.certified[0])]
+        uncertified = ~check.certified[0]
+        if uncertified.any():
+            bad = uncertified.tolist()
+            per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
+        else:
+            per_agent = [[] for _ in self._agent_pairs]
         outside = bool(check.outside_domain[0].any())
-        for k, a in enumerate(agents):
+        shielded = self.mode == "shield" and proposed is not None
+        if shielded:
+            norms = np.linalg.norm(applied - proposed, axis=1).tolist()
+            intervened = switched.tolist()
+        for k, a in enumerate(self.env.unwrapped.possible_agents):
             if a not in infos:
                 continue
-            mine = [p for p in uncertified if k in p]
             entry: dict[str, Any] = {
-                "certified": not mine,
-                "uncertified_pairs": mine,
+                "certified": not per_agent[k],
+                "uncertified_pairs": per_agent[k],
                 "outside_domain": outside,
                 "latency_us": self._latency_us,
             }
-            if self.mode == "shield" and proposed is not None:
+            if shielded:
                 entry.update(
-                    shield_intervened=bool(switched[k]),
-                    proposed_action=proposed[k].copy(),
-                    applied_action=applied[k].copy(),
-                    correction_norm=float(np.linalg.norm(applied[k] - proposed[k])),
+                    shield_intervened=intervened[k],
+                    proposed_action=proposed[k],
+                    applied_action=applied[k],
+                    correction_norm=norms[k],
                     event=event,
                 )
             infos[a]["shield"] = entry
