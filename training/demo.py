@@ -625,7 +625,8 @@ def format_table(summary: dict[str, Any]) -> str:
         text = (f"{r['collision_episodes']}/{r['episodes']} episodes collide, "
                 f"certified {r['certified_fraction']:.1%} of {r['steps']} steps")  # fmt: skip
         if key == "rollout_verified":
-            text += f", collisions after certified: {r['collisions_after_certified']}"
+            text += (f" ({r['multi_step_horizon']}-step: {r['certified_fraction_multi']:.1%}), "
+                     f"collisions after certified: {r['collisions_after_certified']}")  # fmt: skip
         if key.endswith("_shield"):
             text += (f", interventions {r['interventions']}, no_certified_option "
                      f"{r['no_certified_option']}, outside_domain {r['outside_domain']}, "
