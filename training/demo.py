@@ -76,7 +76,7 @@ class DemoConfig:
 
 
 FULL = DemoConfig()
-"""The sizes of ``rebar demo`` (about 3-5 minutes on a 2-core machine)."""
+"""The sizes of ``rebar demo`` (about 2-3 minutes on a shared 2-core machine)."""
 
 QUICK = DemoConfig(
     samples=30_000,
