@@ -45,7 +45,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import Certificate, check_policies, load_certificate
 from shield.network import NetworkStack, ReLUNetwork, load_network
-from shield.online import OnlineChecker, PairSets
+from shield.online import OnlineChecker, PairSets, pair_sets_from_certificate
 
 __all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
 
@@ -115,13 +115,16 @@ class ShieldWrapper(BaseParallelWrapper):
         self.backup = list(backup) if backup is not None else load_certified_policies(cert)
         check_policies(cert, self.backup)
         self._backup_stack = NetworkStack(self.backup)
-        self._collision = OnlineChecker(
+        # The shield's prediction test: step 1 the collision set, step 2 the one-step RBPOA.
+        collision = (-system.collision.H, -system.collision.d)
+        self._predict = OnlineChecker(
             system,
             [
-                PairSets(p, (-system.collision.H,), (-system.collision.d,), (False,))
-                for p in self.checker.pairs
+                PairSets(sets.agents, (collision[0], sets.directions[0]),
+                         (collision[1], sets.offsets[0]), (False, sets.empty[0]))
+                for sets in pair_sets_from_certificate(cert)
             ],
-        )
+        )  # fmt: skip
         self._system = system
         self._pi = np.array([p[0] for p in self.checker.pairs])
         self._pj = np.array([p[1] for p in self.checker.pairs])
@@ -221,10 +224,7 @@ class ShieldWrapper(BaseParallelWrapper):
         system = self._system
         nxt = system.step(y, u)  # next state of the measured state; radius covers the noise
         center = (nxt[self._pj, POSITION] - nxt[self._pi, POSITION])[None]
-        radius = self._next_radius
-        hits = self._collision.intersects_box(center, radius, steps=1)[0]
-        hits |= self.checker.intersects_box(center, radius, steps=1)[0]
-        return hits
+        return self._predict.intersects_box(center, self._next_radius, steps=2)[0]
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         system = self._system
