@@ -50,8 +50,9 @@ _CACHE: dict[str, PairResult] = {}
 
 
 def reference_result(reference: dict, case: str) -> PairResult:
-    """The verifier's one-step RBPOA of a reference case (reference setup), cached per session."""
+    """The verifier's one-step RBPOA of a reference case (reference setup, MILPs over two
+    processes), cached per session."""
     if case not in _CACHE:
         system, nets, D, _ = reference_case(reference, case)
-        _CACHE[case] = verify_pair(system, nets, 0, 1, D, next_state_in_domain=True)
+        _CACHE[case] = verify_pair(system, nets, 0, 1, D, next_state_in_domain=True, workers=2)
     return _CACHE[case]
