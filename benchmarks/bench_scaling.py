@@ -17,7 +17,10 @@ scaling scenario: ``make_scenario("vector-field-10", n_agents=N)``; one hidden l
 * **speed-up** -- on the pairs of ``--speedup-agents`` agents, the wall time of one process
   (``backend="serial"``), of the ``spawn`` process pool with ``--workers`` workers, and of a
   local Ray cluster with ``--workers`` CPUs (started once before the timed runs; its start-up is
-  reported separately), ``--repeats`` times each, interleaved; medians and ratios.
+  reported separately), ``--repeats`` times each, interleaved; medians and ratios. Beside the
+  wall times, ``pairs_in_flight`` is the sum of the pairs' own seconds over the wall time: how
+  many pairs ran at once on average (about ``--workers`` when cores are free; the wall-time
+  speed-up only follows it when nobody else is using the cores).
 
 The machine is shared: the load average (``os.getloadavg``) is recorded before and after every
 measurement. The certificates of all backends are checked equal (timings aside).
@@ -100,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--agents", type=_ints, default=[2, 5, 10, 20], help="agent counts")
-    p.add_argument("--subset", type=int, default=8, help="pairs measured when there are more")
+    p.add_argument("--subset", type=int, default=10, help="pairs measured when there are more")
     p.add_argument("--speedup-agents", type=int, default=5, help="N of the speed-up runs")
-    p.add_argument("--repeats", type=int, default=3, help="repeats of each speed-up run")
+    p.add_argument("--repeats", type=int, default=5, help="repeats of each speed-up run")
     p.add_argument("--workers", type=int, default=2, help="pool processes / Ray CPUs")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray runs")
     p.add_argument("--directions", type=int, default=8, help="facet directions")
@@ -167,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         system, nets, paths = systems[n]
         speed_pairs = system.pairs
         runs: dict[str, list[float]] = {"serial": [], "process": [], "ray": []}
+        busy: dict[str, list[float]] = {"serial": [], "process": [], "ray": []}
         loads: list[list[float]] = []
         certs = {}
         ray_start = None
@@ -186,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                     workers = 1 if backend == "serial" else args.workers
                     wall, cert = _verify(system, nets, paths, D, speed_pairs, backend, workers, tmp)
                     runs[backend].append(round(wall, 2))
+                    busy[backend].append(round(sum(e["seconds"] for e in cert["pairs"]) / wall, 2))
                     certs.setdefault(backend, strip_timings(cert))
                     print(f"speed-up run {backend}: {wall:.1f} s (load {loads[-1]})", flush=True)
         finally:
@@ -197,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         result["speedup"] = {
             "agents": n, "pairs": len(speed_pairs), "workers": args.workers,
             "wall_seconds": runs, "median_seconds": {b: round(v, 2) for b, v in med.items()},
+            "pairs_in_flight": busy,
             "speedup_process_pool": round(med["serial"] / med["process"], 2),
             "speedup_ray": round(med["serial"] / med["ray"], 2) if "ray" in med else None,
             "ray_init_seconds": None if ray_start is None else round(ray_start, 1),

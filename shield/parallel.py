@@ -266,7 +266,10 @@ _source_hash: str | None = None
 def verifier_source_hash() -> str:
     """sha256 of the verifier's source files (MILP encoding, bounds, ReBAR, system, geometry).
 
-    Part of every cache key, so a cached pair is only reused by the very code that computed it.
+    Read once, when this module is imported (just after the verifier itself). Part of every cache
+    key, so a cached pair is only reused by the very code that computed it; workers compare it
+    with their parent's, so a run never mixes pairs computed by two versions of the verifier
+    (e.g. when a source file is edited while a long run spawns its workers).
     """
     global _source_hash
     if _source_hash is None:
@@ -437,6 +440,7 @@ class _Context:
     networks: tuple[ReLUNetwork, ...]
     directions: NDArray[np.float64]
     options: VerifyOptions
+    source_hash: str = ""
 
 
 _banner_done = False
@@ -463,6 +467,12 @@ def _swallow_highs_banner() -> None:
 
 
 def _solve(ctx: _Context, i: int, j: int, progress: Callable[[int], Any] | None) -> dict:
+    if ctx.source_hash and ctx.source_hash != verifier_source_hash():
+        raise RuntimeError(
+            f"pair ({i}, {j}): this worker (pid {os.getpid()}) imported another version of the "
+            "verifier than the process that started the run (were shield/ or rebar_env/ sources "
+            "edited during the run?); restart the run (with --resume to keep finished pairs)"
+        )
     _swallow_highs_banner()
     res = verify_pair(
         ctx.system, ctx.networks, i, j, ctx.directions, progress=progress,
@@ -665,7 +675,7 @@ def verify_pairs(
     if workers is not None and (isinstance(workers, bool) or int(workers) != workers
                                 or workers < 1):  # fmt: skip
         raise ValueError(f"workers: need a whole number >= 1, got {workers!r}")
-    ctx = _Context(system, tuple(networks), D, options)
+    ctx = _Context(system, tuple(networks), D, options, verifier_source_hash())
     out: dict[tuple[int, int], dict] = {}
 
     def done(pair: tuple[int, int], entry: dict) -> None:
@@ -944,3 +954,6 @@ def strip_timings(data: dict) -> dict:
         for step in pair.get("steps", []):
             step.pop("profile", None)
     return data
+
+
+verifier_source_hash()  # at import: the hash of the code this process runs

@@ -362,3 +362,16 @@ def test_bad_inputs_are_named(setup):
         VerifyOptions(steps=0)
     with pytest.raises(ValueError, match="time_limit"):
         VerifyOptions(time_limit=-1.0)
+
+
+def test_worker_refuses_another_verifier_version(setup):
+    """A worker that imported other verifier sources than its parent does not compute the pair."""
+    import shield.parallel as par
+
+    ctx = par._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
+                       source_hash="0" * 64)  # fmt: skip
+    with pytest.raises(RuntimeError, match="another version of the verifier"):
+        par._solve(ctx, 0, 1, None)
+    ok = par._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
+                      source_hash=par.verifier_source_hash())  # fmt: skip
+    assert par._solve(ok, 0, 1, None)["agents"] == [0, 1]
