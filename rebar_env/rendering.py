@@ -27,14 +27,16 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rebar_env.files import atomic_write
 from rebar_env.scenarios import Scenario
 
-__all__ = ["Canvas", "Renderer", "Color"]
+__all__ = ["Canvas", "Renderer", "Color", "save_gif"]
 
 Color = tuple[int, int, int] | tuple[int, int, int, int]
 
@@ -339,3 +341,24 @@ class Renderer:
         if self.pygame is not None and self._window is not None:
             self.pygame.display.quit()
             self._window = None
+
+
+def save_gif(frames: Sequence[ArrayLike], path: str | os.PathLike, fps: int = 10) -> Path:
+    """Write ``rgb_array`` frames (``H x W x 3`` uint8) as a looping GIF, atomically.
+
+    :param frames: the frames, e.g. from ``env.render()`` at every step (``None``s are skipped).
+    :param path: the target file.
+    :param fps: frames per second.
+    :raises ValueError: no frames.
+    """
+    from PIL import Image
+
+    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames if f is not None]
+    if not images:
+        raise ValueError(f"{path}: no frames to write")
+    duration = int(1000 / max(1, int(fps)))
+
+    def write(tmp: str) -> None:
+        images[0].save(tmp, save_all=True, append_images=images[1:], duration=duration, loop=0)
+
+    return atomic_write(path, write, suffix=".gif")

@@ -11,12 +11,13 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from rebar_env.files import atomic_write
 
 __all__ = ["NetworkStack", "ReLUNetwork", "load_network", "save_network"]
 
@@ -162,18 +163,7 @@ def load_network(path: str | os.PathLike, input_dim: int | None = None) -> ReLUN
 
 def save_network(net: ReLUNetwork, path: str | os.PathLike) -> Path:
     """Write ``net`` as ``.npz`` atomically (temp file + rename); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **net.arrays())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda tmp: np.savez(tmp, **net.arrays()), suffix=".npz")
 
 
 

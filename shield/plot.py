@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.files import atomic_write
 from rebar_env.geometry import Polygon
 
 __all__ = ["plot_pair", "save_figure"]
@@ -60,9 +61,6 @@ def plot_pair(
 
 
 def save_figure(fig, path: str | os.PathLike) -> None:
-    """Save a figure atomically-enough (temp name, then rename)."""
-    path = os.fspath(path)
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.tmp{ext or '.png'}"
-    fig.savefig(tmp, dpi=130, bbox_inches="tight")
-    os.replace(tmp, path)
+    """Save a figure atomically (temp file, then rename); PNG unless the path says otherwise."""
+    suffix = os.path.splitext(os.fspath(path))[1] or ".png"
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight"), suffix=suffix)

@@ -493,15 +493,9 @@ def _episodes(
 
 
 def _write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
-    from PIL import Image
+    from rebar_env.rendering import save_gif
 
-    images = [Image.fromarray(np.asarray(f)) for f in frames if f is not None]
-    if not images:
-        raise ValueError("gif: the renderer returned no frames")
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    os.replace(tmp, path)
-    return path
+    return save_gif(frames, path, fps)
 
 
 # -- the pipeline -------------------------------------------------------------------------------

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rebar_env.files import atomic_write
 
 __all__ = ["write_json", "write_npz", "to_jsonable"]
 
@@ -34,18 +35,7 @@ def to_jsonable(value: Any) -> Any:
 
 
 def _atomic(path: Path, suffix: str, write) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, write, suffix=suffix)
 
 
 def write_json(path: str | os.PathLike, data: Any) -> Path:

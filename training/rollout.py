@@ -205,9 +205,8 @@ def record_gif(
         whose frames show the RBPOAs).
     :return: the path.
     """
-    from PIL import Image
-
     from rebar_env.env import parallel_env
+    from rebar_env.rendering import save_gif
 
     env = parallel_env(scenario, render_mode="rgb_array")
     if wrap is not None:
@@ -224,13 +223,7 @@ def record_gif(
         fps = fps or int(env.metadata.get("render_fps", 10))
     finally:
         env.close()
-    images = [Image.fromarray(np.asarray(f)) for f in frames if f is not None]
     if on_frame is not None:
         for f in frames:
             on_frame(f)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    os.replace(tmp, path)
-    return path
+    return save_gif(frames, path, fps)

@@ -47,6 +47,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from tqdm.auto import tqdm
 
+from rebar_env.files import atomic_write
 from rebar_env.scenarios import Scenario
 from shield.certificate import Certificate, load_certificate
 from shield.network import ReLUNetwork, load_network
@@ -452,13 +453,10 @@ def plot_comparison(result: dict[str, Any], path: str | os.PathLike) -> Path:
         fontsize=10,
     )
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120), suffix=".png")
+    finally:
+        plt.close(fig)
 
 
 # -- the VecEnv ---------------------------------------------------------------------------------
