@@ -22,8 +22,11 @@ scaling scenario: ``make_scenario("vector-field-10", n_agents=N)``; one hidden l
   many pairs ran at once on average (about ``--workers`` when cores are free; the wall-time
   speed-up only follows it when nobody else is using the cores).
 
-The machine is shared: the load average (``os.getloadavg``) is recorded before and after every
-measurement. The certificates of all backends are checked equal (timings aside).
+Run it from a frozen copy of the code when others edit the verifier (``git archive HEAD | tar -x
+-C /tmp/snap``, then ``PYTHONPATH=/tmp/snap .venv/bin/python /tmp/snap/benchmarks/...``): workers
+refuse to mix verifier versions. The machine is shared: the load average (``os.getloadavg``) is
+recorded before and after every measurement. The certificates of all backends are checked equal
+(timings aside).
 """
 
 from __future__ import annotations
@@ -47,7 +50,12 @@ sys.path.insert(0, str(ROOT))
 from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.network import load_network  # noqa: E402
-from shield.parallel import VerifyOptions, run_verification, strip_timings  # noqa: E402
+from shield.parallel import (  # noqa: E402
+    VerifyOptions,
+    run_verification,
+    strip_timings,
+    verifier_source_hash,
+)
 
 
 def _ints(text: str) -> list[int]:
@@ -124,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         "setup": {"scenario": "vector-field-N", "hidden": _ints(args.hidden),
                   "bc_samples": args.samples, "bc_epochs": args.epochs,
                   "directions": args.directions, "steps": 1, "time_limit": None,
-                  "subset": args.subset, "workers": args.workers},  # fmt: skip
+                  "subset": args.subset, "workers": args.workers,
+                  "verifier_source_hash": verifier_source_hash()},  # fmt: skip
         "scaling": [],
     }
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmpdir:
