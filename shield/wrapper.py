@@ -14,16 +14,22 @@ certified ones; the wrapper checks their hashes):
 * In ``shield`` mode (post-posed, the simplex idea): the proposed actions of any learner are
   accepted only if, for every pair, the exactly predicted set of next relative positions (linear
   dynamics, the measurement-noise box of the current state, the known actions) misses both the
-  collision set and the pair's RBPOA, so the verified backup can take over safely one step later.
-  Otherwise the agents of each offending pair switch to their backup actions, and the check is
-  repeated, growing the switched set to a fixed point. A pair whose two agents both run the
-  backup is accepted when the pair is certified now (the certificate's guarantee). All agents on
-  backup is the last resort. Hence, from a certified state, the step that follows an accepted or
-  overridden step is collision-free. When no option is certified (a pair offends even with every
-  agent on backup), ``info[agent]["shield"]["event"]`` says ``"no_certified_option"``, and when
-  the measurement's uncertainty box leaves X (the prediction no longer bounds the true state) it
-  says ``"outside_domain"``: in both cases the wrapper applies the backup and does not hide it.
-  Every step whose ``event`` is ``None`` is followed by a collision-free step.
+  collision set and the pair's RBPOA, so the verified backup can take over safely one step
+  later, and every agent's predicted next state stays in X (where the certificate holds).
+  Otherwise the agents of each offending pair (and each agent that would leave X) switch to
+  their backup actions, and the check is repeated, growing the switched set to a fixed point.
+  A pair whose two agents both run the backup is accepted when the pair is certified now (the
+  certificate's guarantee). All agents on backup is the last resort. Hence, from a state known
+  to be in X, the step that follows an accepted or overridden step is collision-free. When no
+  option is certified (a pair offends even with every agent on backup),
+  ``info[agent]["shield"]["event"]`` says ``"no_certified_option"``, and when the true state is
+  not known to be in X (the prediction no longer bounds it) it says ``"outside_domain"``: in
+  both cases the wrapper applies the backup and does not hide it. Every step whose ``event`` is
+  ``None`` is followed by a collision-free step.
+
+The domain: the true state is known to be in X when the measurement's noise box lies in X, or
+(``track_domain``) when the previous step's exact next-state prediction did; otherwise pairs are
+reported ``outside_domain`` and nothing is certified.
 
 What goes into ``info[agent]["shield"]``: ``certified`` (all pairs of the agent certified this
 step), ``uncertified_pairs``, ``outside_domain``, ``latency_us`` (the check), and in shield mode
@@ -66,6 +72,11 @@ class ShieldWrapper(BaseParallelWrapper):
     :param intervention_penalty: subtracted from an agent's reward on steps it was overridden.
     :param backend: online check backend, ``"exact"`` or ``"highs"``.
     :param assume_in_domain: passed to the online check (trust that the true state is in X).
+    :param track_domain: carry the proof that the true state is in X from step to step: when the
+        exact prediction of the next state (the noise box of the current measurement pushed
+        through the dynamics with the applied actions) lies in X, the next state is in X, so the
+        next check needs no margin from the boundary (sound; the first step of an episode still
+        needs the measurement's noise box inside X).
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -79,6 +90,7 @@ class ShieldWrapper(BaseParallelWrapper):
         intervention_penalty: float = 0.0,
         backend: str = "exact",
         assume_in_domain: bool = False,
+        track_domain: bool = True,
     ) -> None:
         super().__init__(env)
 
@@ -103,6 +115,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self.mode = mode
         self.backend = backend
         self.assume_in_domain = bool(assume_in_domain)
+        self.track_domain = bool(track_domain)
         self.intervention_penalty = float(intervention_penalty)
         if not cert.complete:
             missing = sorted(set(system.pairs) - set(cert.pairs))
@@ -131,6 +144,8 @@ class ShieldWrapper(BaseParallelWrapper):
         a_pos = np.abs(system.A[:, POSITION, :])  # (N, 2, 4)
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self._next_radius = growth[self._pi] + growth[self._pj]
+        self._next_state_radius = np.einsum("nij,nj->ni", np.abs(system.A), system.eps)
+        self._known_in_domain = False
         self._agent_pairs = [
             [p for p, pair in enumerate(self.checker.pairs) if k in pair]
             for k in range(system.n_agents)
@@ -149,6 +164,7 @@ class ShieldWrapper(BaseParallelWrapper):
             "no_certified_option": 0,
             "collisions": 0,
         }
+        self._known_in_domain = False  # the first measurement must prove it
         self._observe()
         return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
 
@@ -160,7 +176,15 @@ class ShieldWrapper(BaseParallelWrapper):
         if self.mode == "shield":
             applied, switched, event = self._shield(proposed)
             actions = {a: applied[k] for k, a in enumerate(agents)}
+        # The true state is in X now (proved by the measurement or by the last prediction); if
+        # the exact prediction of the next state with the applied actions stays in X, it will be
+        # in X then too, whatever the next measurement looks like.
+        in_domain_now = not bool(self._last_check.outside_domain[0].any())
+        next_in_domain = in_domain_now and bool(
+            self._predicted_in_domain(self._measurement(), applied).all()
+        )
         obs, rewards, terms, truncs, infos = self.env.step(actions)
+        self._known_in_domain = next_in_domain and self.track_domain
         if self.intervention_penalty and switched.any():
             for k, a in enumerate(agents):
                 if switched[k] and a in rewards:
@@ -206,7 +230,7 @@ class ShieldWrapper(BaseParallelWrapper):
             self._measurement(),
             steps=self.horizon,
             backend=self.backend,
-            assume_in_domain=self.assume_in_domain,
+            assume_in_domain=self.assume_in_domain or self._known_in_domain,
         )
         self._latency_us = 1e6 * (time.perf_counter() - start)
         self._totals["certified_steps"] = self._totals.get("certified_steps", 0) + int(
@@ -218,6 +242,15 @@ class ShieldWrapper(BaseParallelWrapper):
         n = self._system.n_agents
         inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
         return self._system.clip_control(self._backup_stack(inputs))
+
+    def _predicted_in_domain(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
+        """Per agent: the exact next-state box (noise of ``y`` propagated) lies inside X."""
+        nxt = self._system.step(y, u)
+        return np.all(
+            (nxt - self._next_state_radius >= self._system.x_low)
+            & (nxt + self._next_state_radius <= self._system.x_high),
+            axis=1,
+        )
 
     def _predicted_unsafe(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
         """Pairs whose predicted next relative-position box meets the collision set or RBPOA."""
@@ -239,23 +272,27 @@ class ShieldWrapper(BaseParallelWrapper):
         if self._last_check.outside_domain[0].any():
             # The measurement no longer bounds the true state: nothing can be predicted.
             return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
-        if not self._predicted_unsafe(y, proposed).any():
-            return proposed, np.zeros(n, dtype=bool), None  # the common case: no backup needed
-        backup = self._backup_actions()
         switched = np.zeros(n, dtype=bool)
+        backup = None  # computed only when a proposal is refused
+        u = proposed
         while True:
-            u = np.where(switched[:, None], backup, proposed)
             unsafe = self._predicted_unsafe(y, u)
             both_backup = switched[self._pi] & switched[self._pj]
             offending = unsafe & ~(both_backup & certified_now)
-            if not offending.any():
+            # a learner's action that would take its agent out of X is refused too: the
+            # certificate (and the prediction at the next step) only hold inside X
+            leaving = ~self._predicted_in_domain(y, u) & ~switched
+            if not offending.any() and not leaving.any():
                 return u, switched, None
-            grown = switched.copy()
+            if backup is None:
+                backup = self._backup_actions()
+            grown = switched | leaving
             grown[self._pi[offending]] = True
             grown[self._pj[offending]] = True
             if np.array_equal(grown, switched):
                 return backup, np.ones(n, dtype=bool), "no_certified_option"
             switched = grown
+            u = np.where(switched[:, None], backup, proposed)
 
     def _annotate(self, infos, proposed, applied, switched, event):
         check = self._last_check

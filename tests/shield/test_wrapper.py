@@ -195,3 +195,32 @@ def test_certificate_check_api_on_a_real_certificate(cert_path):
     assert 0.0 < exact.certified.mean() < 1.0
     single = cert.check(y[0])
     assert single.certified.shape == (1, 1) and single.certified[0, 0] == exact.certified[0, 0]
+
+
+def test_tracking_the_domain_certifies_more_near_the_boundary_and_stays_sound(cert_path):
+    """An agent gliding along a wall: the measurement's noise box often pokes out of X, but the
+    previous step's exact prediction still proves the true state is inside."""
+
+    def outside_rate(track: bool) -> tuple[float, int]:
+        env = ShieldWrapper(
+            rebar_env.parallel_env("rvo-pair-si", max_steps=8), cert_path, track_domain=track
+        )
+        flags, collisions_after_certified = [], 0
+        for seed in range(150):
+            x = np.zeros((2, 4))
+            x[0, :2] = [0.95, 1.0]
+            x[1, :2] = [8.0, 8.0]
+            _, infos = env.reset(seed=seed, options={"initial_state": x})
+            certified = infos["agent_0"]["shield"]["certified"]
+            while env.agents:
+                _, _, _, _, infos = env.step({"agent_0": [0.0, 1.0], "agent_1": [0.0, 0.0]})
+                collisions_after_certified += certified and infos["agent_0"]["cost"] > 0
+                certified = infos["agent_0"]["shield"]["certified"]
+                flags.append(infos["agent_0"]["shield"]["outside_domain"])
+        return float(np.mean(flags)), collisions_after_certified
+
+    tracked, bad_tracked = outside_rate(True)
+    untracked, bad_untracked = outside_rate(False)
+    assert untracked > 0.02, "the setup should put the noise box over the wall often"
+    assert tracked < 0.5 * untracked
+    assert bad_tracked == bad_untracked == 0
