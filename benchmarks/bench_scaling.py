@@ -120,20 +120,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hidden", default="8", help="BC hidden sizes (default 8: one layer)")
     p.add_argument("--samples", type=int, default=40_000, help="BC uniform samples")
     p.add_argument("--epochs", type=int, default=25, help="BC epochs")
-    p.add_argument("--policy-dir", default=str(ROOT / "runs" / "bench-scaling"),
-                   help="where the BC policies are written (reused if present)")
+    p.add_argument(
+        "--policy-dir",
+        default=str(ROOT / "runs" / "bench-scaling"),
+        help="where the BC policies are written (reused if present)",
+    )
     p.add_argument("--retrain", action="store_true", help="train even if policies exist")
     args = p.parse_args(argv)
 
     D = unit_directions(args.directions)
     result: dict = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                    "uptime_start": _uptime()},  # fmt: skip
-        "setup": {"scenario": "vector-field-N", "hidden": _ints(args.hidden),
-                  "bc_samples": args.samples, "bc_epochs": args.epochs,
-                  "directions": args.directions, "steps": 1, "time_limit": None,
-                  "subset": args.subset, "workers": args.workers,
-                  "verifier_source_hash": verifier_source_hash()},  # fmt: skip
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "uptime_start": _uptime(),
+        },  # fmt: skip
+        "setup": {
+            "scenario": "vector-field-N",
+            "hidden": _ints(args.hidden),
+            "bc_samples": args.samples,
+            "bc_epochs": args.epochs,
+            "directions": args.directions,
+            "steps": 1,
+            "time_limit": None,
+            "subset": args.subset,
+            "workers": args.workers,
+            "verifier_source_hash": verifier_source_hash(),
+        },  # fmt: skip
         "scaling": [],
     }
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmpdir:

@@ -539,8 +539,12 @@ def _run_processes(
     for _ in range(n):
         tasks.put(None)
     procs = [
-        mp.Process(target=_worker_main, args=(ctx, tasks, results, on_milp is not None),
-                   name=f"rebar-pair-worker-{k}", daemon=True)  # fmt: skip
+        mp.Process(
+            target=_worker_main,
+            args=(ctx, tasks, results, on_milp is not None),
+            name=f"rebar-pair-worker-{k}",
+            daemon=True,
+        )  # fmt: skip
         for k in range(n)
     ]
     for p in procs:
@@ -908,8 +912,15 @@ class _Bars:
         self._pairs = tqdm(total=pairs, initial=done, unit="pair", desc="pairs", file=sys.stderr,
                            position=0, dynamic_ncols=True)  # fmt: skip
         self._milps = (
-            tqdm(total=milps, unit="MILP", desc="MILPs", file=sys.stderr, position=1,
-                 leave=False, dynamic_ncols=True)  # fmt: skip
+            tqdm(
+                total=milps,
+                unit="MILP",
+                desc="MILPs",
+                file=sys.stderr,
+                position=1,
+                leave=False,
+                dynamic_ncols=True,
+            )  # fmt: skip
             if milp and milps
             else None
         )

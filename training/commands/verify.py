@@ -38,35 +38,70 @@ def _positive_int(text: str) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``rebar verify``."""
     parser.add_argument("--scenario", required=True, help="scenario name (see `rebar demo`)")
-    parser.add_argument("--n-agents", type=_positive_int, default=None,
-                        help="number of agents, for scenarios of any size (circle-swap, ...)")
+    parser.add_argument(
+        "--n-agents",
+        type=_positive_int,
+        default=None,
+        help="number of agents, for scenarios of any size (circle-swap, ...)",
+    )
     parser.add_argument("--policies", nargs="+", required=True,
                         help="one .npz policy per agent, in agent order")  # fmt: skip
-    parser.add_argument("--directions", type=int, default=40,
-                        help="number of facet directions, evenly spaced from (1, 0) (default 40)")
+    parser.add_argument(
+        "--directions",
+        type=int,
+        default=40,
+        help="number of facet directions, evenly spaced from (1, 0) (default 40)",
+    )
     parser.add_argument("--steps", type=int, default=1, help="backward steps tau (default 1)")
-    parser.add_argument("--next-state-in-domain", action="store_true",
-                        help="also require the next state to lie in X (the released code's model)")
-    parser.add_argument("--time-limit", type=float, default=None,
-                        help="seconds per MILP (a stopped MILP still gives a sound, looser bound)")
-    parser.add_argument("--pairs", default=None, metavar="I-J[,I-J...]",
-                        help="only these pairs, e.g. 0-1,2-5 (default: all); the certificate "
-                        "still describes the whole system")
+    parser.add_argument(
+        "--next-state-in-domain",
+        action="store_true",
+        help="also require the next state to lie in X (the released code's model)",
+    )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        help="seconds per MILP (a stopped MILP still gives a sound, looser bound)",
+    )
+    parser.add_argument(
+        "--pairs",
+        default=None,
+        metavar="I-J[,I-J...]",
+        help="only these pairs, e.g. 0-1,2-5 (default: all); the certificate "
+        "still describes the whole system",
+    )
     parser.add_argument("--out", required=True, help="certificate path (JSON)")
-    parser.add_argument("--resume", action="store_true",
-                        help="keep the pairs already in --out (same system, policies, options) "
-                        "and verify only the others")
-    parser.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
-                        help="where pairs run: a local process pool (default), this process, "
-                        "or a Ray cluster")
-    parser.add_argument("--workers", type=_positive_int, default=None,
-                        help="worker processes (default: all cores); with --backend ray, the "
-                        "CPUs of the local cluster it starts")
-    parser.add_argument("--address", default=None,
-                        help="Ray cluster address (e.g. auto, ray://host:10001); default: start "
-                        "a local one")
-    parser.add_argument("--cache", default=None, metavar="DIR",
-                        help="pair cache folder (default: $REBAR_CACHE_DIR or ~/.cache/rebar)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the pairs already in --out (same system, policies, options) "
+        "and verify only the others",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("process", "serial", "ray"),
+        default="process",
+        help="where pairs run: a local process pool (default), this process, or a Ray cluster",
+    )
+    parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="worker processes (default: all cores); with --backend ray, the "
+        "CPUs of the local cluster it starts",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address (e.g. auto, ray://host:10001); default: start a local one",
+    )
+    parser.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="pair cache folder (default: $REBAR_CACHE_DIR or ~/.cache/rebar)",
+    )
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")  # fmt: skip
 
