@@ -10,8 +10,10 @@ is still HiGHS's dual bound (minus :func:`shield.rebar.offset_margin`, applied b
 splits them into angularly contiguous chunks handed to ``workers`` processes (``spawn``), each with
 its own ``Highs`` (HiGHS's thread pool is per process; ``threads`` is never changed). Inside a
 daemonic process (e.g. a ``multiprocessing.Pool`` worker, which may not have children) it falls
-back to one process. The results are the same as in one process up to the MILP tolerances: every
-offset is a dual bound, whatever the starting point.
+back to one process. ``spawn`` re-imports the caller's main module in each worker, so a script
+that uses ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard. The results are
+the same as in one process up to the MILP tolerances: every offset is a dual bound, whatever the
+starting point.
 """
 
 from __future__ import annotations
@@ -202,8 +204,7 @@ def solve_directions(
             if res.status == "infeasible":
                 break
         return out, solver.model.n_binaries
-    # seed the pool with one solve per worker-chunk start is left to the workers; chunks are
-    # several per worker so the load balances (a chunk's first solve is the slowest: no start)
+    # two chunks per worker so the load balances; a worker's pool persists across its chunks
     chunks = _chunks(D, min(len(D), 2 * workers))
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
