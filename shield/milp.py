@@ -4,10 +4,18 @@
 
 * the true joint state ``s`` of all N agents in the domain X (agents other than ``i, j`` are free
   in X: every policy sees the whole joint state);
-* the measurement ``y`` with ``|y - s| <= eps`` componentwise (symmetric) and ``y`` in X; one ``y``
+* the measurement ``y`` with ``|y - s| <= r`` componentwise (symmetric) and ``y`` in X; one ``y``
   feeds both policies (``measurement="shared"``) or each policy gets its own (``"independent"``).
-  The environment measures ``clip(s + e, X)``, which always lies in ``[s - eps, s + eps] ∩ X``, so
-  the encoding over-approximates it;
+  The environment measures ``v = clip(s + e, X)``, which lies in ``[s - eps, s + eps] ∩ X``, and
+  hands the policies ``float32(v)``, up to ``2^-24 |v|`` away. The radius is therefore widened by
+  the rounding slack, ``r = eps + 2^-23 max(|x_low|, |x_high|) + 2^-126`` (:func:`noise_radius`,
+  also for components with ``eps = 0``); ``y`` stays in X because rounding to nearest is monotone
+  and the bounds of X are float32 numbers (where one is not, that side is widened by the slack
+  too, :func:`measurement_domain`). So the encoding over-approximates what a policy sees;
+* optionally a :class:`Region`: a box of true states and rows bounding ``p_j - p_i``.
+  :func:`full_region` is X with the relative box of the states that can reach the target at all
+  (target's bounding box grown by the largest one-step relative displacement), a valid
+  constraint that removes no feasible state;
 * each policy ``z_l = W_l h_{l-1} + b_l``, ``h_l = relu(z_l)`` with the big-M encoding from
   per-neuron pre-activation bounds (stable neurons get no binary);
 * the control clipped exactly to U: ``clip(v, lo, hi) = lo + relu(v - lo) - relu(v - hi)``;
