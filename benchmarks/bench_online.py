@@ -87,7 +87,7 @@ def synthetic_certificate(n_agents: int, folder: str, directions: int = 40) -> s
     for a in range(n_agents):
         net = ReLUNetwork(
             (rng.normal(size=(20, d_in)) * 0.1, rng.normal(size=(20, 20)) * 0.1,
-             rng.normal(size=(2, 20)) * 0.1),
+             np.zeros((2, 20))),  # the backup holds its velocity (u = 0)
             (np.zeros(20), np.zeros(20), np.zeros(2)),
         )  # fmt: skip
         paths.append(str(save_network(net, os.path.join(folder, f"agent_{a}.npz"))))
@@ -106,9 +106,12 @@ def synthetic_certificate(n_agents: int, folder: str, directions: int = 40) -> s
     return out
 
 
-def _env_steps_per_second(env, n_steps: int, seed: int = 0) -> float:
+def _env_steps_per_second(env, n_steps: int, learner: str, seed: int = 0) -> float:
     rng = np.random.default_rng(seed)
-    actions = [{a: rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(64)]
+    scale = 1.0 if learner == "random" else 0.0  # "hold": u = 0, the shield's accept path
+    actions = [
+        {a: scale * rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(64)
+    ]
     env.reset(seed=seed)
     start = time.perf_counter()
     for k in range(n_steps):
@@ -119,8 +122,13 @@ def _env_steps_per_second(env, n_steps: int, seed: int = 0) -> float:
 
 
 def run_shielded(n_agents: int = 10, n_steps: int = 3000, repeats: int = 5) -> dict:
-    """Steps/s of the plain env, and of the ShieldWrapper in flag and shield mode (interleaved)."""
-    rates: dict[str, list[float]] = {"plain": [], "flag": [], "shield": []}
+    """Steps/s of the plain env and of the ShieldWrapper (flag, shield), interleaved repeats.
+
+    Two learners: ``hold`` (zero controls: the shield accepts every proposal after one
+    prediction) and ``random`` (uniform controls: most proposals are refused and replaced).
+    """
+    runs = ("plain", "flag", "shield-hold", "shield-random")
+    rates: dict[str, list[float]] = {k: [] for k in runs}
     with tempfile.TemporaryDirectory() as folder:
         cert = synthetic_certificate(n_agents, folder)
 
@@ -128,20 +136,22 @@ def run_shielded(n_agents: int = 10, n_steps: int = 3000, repeats: int = 5) -> d
             return rebar_env.parallel_env("circle-swap", n_agents=n_agents)
 
         for _ in range(repeats):
-            rates["plain"].append(_env_steps_per_second(make(), n_steps))
-            rates["flag"].append(_env_steps_per_second(ShieldWrapper(make(), cert), n_steps))
-            rates["shield"].append(
-                _env_steps_per_second(ShieldWrapper(make(), cert, mode="shield"), n_steps)
+            rates["plain"].append(_env_steps_per_second(make(), n_steps, "random"))
+            rates["flag"].append(
+                _env_steps_per_second(ShieldWrapper(make(), cert), n_steps, "random")
             )
+            for learner in ("hold", "random"):
+                rates[f"shield-{learner}"].append(
+                    _env_steps_per_second(
+                        ShieldWrapper(make(), cert, mode="shield"), n_steps, learner
+                    )
+                )
     med = {k: statistics.median(v) for k, v in rates.items()}
-    return {
-        "n_agents": n_agents,
-        "plain_steps_per_s": med["plain"],
-        "flag_steps_per_s": med["flag"],
-        "shield_steps_per_s": med["shield"],
-        "flag_ratio": med["flag"] / med["plain"],
-        "shield_ratio": med["shield"] / med["plain"],
-    }
+    out: dict = {"n_agents": n_agents}
+    for k in runs:
+        out[f"{k}_steps_per_s"] = med[k]
+        out[f"{k}_ratio"] = med[k] / med["plain"]
+    return out
 
 
 def main() -> None:
@@ -158,11 +168,9 @@ def main() -> None:
         )
     print("paper (Gurobi LP): 1400 us per pair")
     shielded = run_shielded()
-    print(
-        f"N={shielded['n_agents']} env steps/s: plain {shielded['plain_steps_per_s']:.0f}, "
-        f"flag {shielded['flag_steps_per_s']:.0f} ({shielded['flag_ratio']:.2f}x), "
-        f"shield {shielded['shield_steps_per_s']:.0f} ({shielded['shield_ratio']:.2f}x)"
-    )
+    print(f"N={shielded['n_agents']} env steps/s (ratio to the plain env):")
+    for k in ("plain", "flag", "shield-hold", "shield-random"):
+        print(f"  {k:14s} {shielded[f'{k}_steps_per_s']:8.0f}  {shielded[f'{k}_ratio']:.2f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"online": rows, "shielded_env": shielded}, f, indent=2)

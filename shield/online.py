@@ -195,6 +195,23 @@ class OnlineChecker:
         certified = ~hits & ~outside
         return CheckResult(certified, outside, hits, list(self.pairs), time.perf_counter() - start)
 
+    def check_one(
+        self, x: NDArray[np.float64], *, steps: int = 1, assume_in_domain: bool = False
+    ) -> tuple[NDArray[np.bool_], bool]:
+        """The exact check of one measured joint state ``x`` of shape ``(N, 4)``, without the
+        validation and bookkeeping of :meth:`check` (the runtime shield's hot path).
+
+        :return: ``(certified (P,), outside_domain)``.
+        """
+        center = (x[self._pj, :2] - x[self._pi, :2])[None]
+        hits = self._intersects_exact(center, steps)[0]
+        outside = not assume_in_domain and not bool(
+            ((x > self._open_lo) & (x < self._open_hi)).all()
+        )
+        if outside:
+            return np.zeros_like(hits), True
+        return ~hits, False
+
     def check_polytope(self, pair: int, A: ArrayLike, b: ArrayLike, *, steps: int = 1) -> bool:
         """Whether the polytope ``A Delta <= b`` (an estimator's uncertainty set for the relative
         position of pair number ``pair``) misses the pair's RBPOAs up to ``steps`` (exact test).
@@ -236,7 +253,6 @@ class OnlineChecker:
     def _intersects_exact(
         self, center: NDArray, steps: int, radius: NDArray | None = None
     ) -> NDArray[np.bool_]:
-        hits = np.zeros(center.shape[:2], dtype=bool)
         if radius is None:
             r, threshold = self._radius, self._facet_threshold
         else:
@@ -245,12 +261,12 @@ class OnlineChecker:
             threshold = self._threshold_cache.get(key)
             if threshold is None:
                 threshold = self._threshold_cache.setdefault(key, self._thresholds(r))
-        cx, cy = center[..., 0, None], center[..., 1, None]  # (B, P, 1)
-        for s in range(steps):
-            # Facet k separates when the box's max of c . Delta, c . center + |c| . r, is below
-            # the offset (minus tol): c . center < threshold = offset - tol - |c| . r.
-            hits |= ~(cx * self._dx[s] + cy * self._dy[s] < threshold[s]).any(axis=-1)
-        return hits
+        # Facet k separates when the box's max of c . Delta, c . center + |c| . r, is below the
+        # offset (minus tol): c . center < threshold = offset - tol - |c| . r. All steps at once:
+        # (B, 1, P, 1) against (steps, P, K).
+        cx, cy = center[:, None, :, 0, None], center[:, None, :, 1, None]
+        separated = (cx * self._dx[:steps] + cy * self._dy[:steps] < threshold[:steps]).any(-1)
+        return ~separated.all(axis=1)
 
     def _thresholds(self, radius: NDArray) -> NDArray[np.float64]:
         """``offset - tol - |c| . r`` per step, pair and facet, for box half-widths ``r``."""

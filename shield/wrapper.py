@@ -151,7 +151,8 @@ class ShieldWrapper(BaseParallelWrapper):
             for k in range(system.n_agents)
         ]
         self._totals: dict[str, float] = {}
-        self._last_check: Any = None
+        self._certified: NDArray[np.bool_] | None = None  # per pair, for the current state
+        self._outside = False
 
     # -- PettingZoo API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -179,10 +180,9 @@ class ShieldWrapper(BaseParallelWrapper):
         # The true state is in X now (proved by the measurement or by the last prediction); if
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
-        in_domain_now = not bool(self._last_check.outside_domain[0].any())
-        next_in_domain = in_domain_now and bool(
-            self._predicted_in_domain(self._measurement(), applied).all()
-        )
+        if self.mode != "shield" or event is not None:  # else _shield's last prediction holds
+            self._next_in_domain = self._predicted_in_domain(self._measurement(), applied)
+        next_in_domain = not self._outside and bool(self._next_in_domain.all())
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
         if self.intervention_penalty and switched.any():
@@ -205,12 +205,12 @@ class ShieldWrapper(BaseParallelWrapper):
     def render(self):
         base = self.env.unwrapped
         renderer = getattr(base, "renderer", None)
-        if renderer is not None and self._last_check is not None:
+        if renderer is not None and self._certified is not None:
             state = base.true_state
             polygons, highlighted = [], []
             for p, (i, j) in enumerate(self.checker.pairs):
                 poly = self.certificate.pair(i, j).polygons[0]
-                uncertified = not bool(self._last_check.certified[0, p])
+                uncertified = not bool(self._certified[p])
                 if poly is not None:
                     color = UNCERTIFIED_COLOR if uncertified else RBPOA_COLOR
                     polygons.append((poly.vertices + state[i, POSITION], color))
@@ -226,15 +226,21 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def _observe(self) -> None:
         start = time.perf_counter()
-        self._last_check = self.checker.check(
-            self._measurement(),
-            steps=self.horizon,
-            backend=self.backend,
-            assume_in_domain=self.assume_in_domain or self._known_in_domain,
-        )
+        y = self._measurement()
+        trust = self.assume_in_domain or self._known_in_domain
+        if self.backend == "exact":
+            self._certified, self._outside = self.checker.check_one(
+                y, steps=self.horizon, assume_in_domain=trust
+            )
+        else:
+            result = self.checker.check(
+                y, steps=self.horizon, backend=self.backend, assume_in_domain=trust
+            )
+            self._certified = result.certified[0]
+            self._outside = bool(result.outside_domain[0].any())
         self._latency_us = 1e6 * (time.perf_counter() - start)
         self._totals["certified_steps"] = self._totals.get("certified_steps", 0) + int(
-            self._last_check.certified.all()
+            self._certified.all()
         )
 
     def _backup_actions(self) -> NDArray[np.float64]:
@@ -243,19 +249,21 @@ class ShieldWrapper(BaseParallelWrapper):
         inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
         return self._system.clip_control(self._backup_stack(inputs))
 
-    def _predicted_in_domain(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
+    def _predicted_in_domain(self, y: NDArray, u: NDArray, nxt=None) -> NDArray[np.bool_]:
         """Per agent: the exact next-state box (noise of ``y`` propagated) lies inside X."""
-        nxt = self._system.step(y, u)
+        if nxt is None:
+            nxt = self._system.step(y, u)
         return np.all(
             (nxt - self._next_state_radius >= self._system.x_low)
             & (nxt + self._next_state_radius <= self._system.x_high),
             axis=1,
         )
 
-    def _predicted_unsafe(self, y: NDArray, u: NDArray) -> NDArray[np.bool_]:
-        """Pairs whose predicted next relative-position box meets the collision set or RBPOA."""
-        system = self._system
-        nxt = system.step(y, u)  # next state of the measured state; radius covers the noise
+    def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
+        """Pairs whose predicted next relative-position box meets the collision set or RBPOA.
+
+        :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
+        """
         center = (nxt[self._pj, POSITION] - nxt[self._pi, POSITION])[None]
         return self._predict.intersects_box(center, self._next_radius, steps=2)[0]
 
@@ -267,22 +275,25 @@ class ShieldWrapper(BaseParallelWrapper):
             agent = self.env.unwrapped.possible_agents[bad]
             raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
         proposed = system.clip_control(proposed)
-        certified_now = self._last_check.certified[0]
+        certified_now = self._certified
         n = system.n_agents
-        if self._last_check.outside_domain[0].any():
+        if self._outside:
             # The measurement no longer bounds the true state: nothing can be predicted.
             return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
         switched = np.zeros(n, dtype=bool)
         backup = None  # computed only when a proposal is refused
         u = proposed
         while True:
-            unsafe = self._predicted_unsafe(y, u)
+            nxt = system.step(y, u)
+            unsafe = self._predicted_unsafe(nxt)
             both_backup = switched[self._pi] & switched[self._pj]
             offending = unsafe & ~(both_backup & certified_now)
             # a learner's action that would take its agent out of X is refused too: the
             # certificate (and the prediction at the next step) only hold inside X
-            leaving = ~self._predicted_in_domain(y, u) & ~switched
+            in_domain = self._predicted_in_domain(y, u, nxt)
+            leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
+                self._next_in_domain = in_domain
                 return u, switched, None
             if backup is None:
                 backup = self._backup_actions()
@@ -295,15 +306,14 @@ class ShieldWrapper(BaseParallelWrapper):
             u = np.where(switched[:, None], backup, proposed)
 
     def _annotate(self, infos, proposed, applied, switched, event):
-        check = self._last_check
         pairs = self.checker.pairs
-        uncertified = ~check.certified[0]
+        uncertified = ~self._certified
         if uncertified.any():
             bad = uncertified.tolist()
             per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
         else:
             per_agent = [[] for _ in self._agent_pairs]
-        outside = bool(check.outside_domain[0].any())
+        outside = self._outside
         shielded = self.mode == "shield" and proposed is not None
         if shielded:
             norms = np.linalg.norm(applied - proposed, axis=1).tolist()
