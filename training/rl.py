@@ -208,8 +208,35 @@ def train_rl(
     model = make_ppo(scenario, config)
     if init is not None:
         warm_start_actor(model, init, scenario)
+    return learn_and_export(model, scenario, config, out_dir, warm_start=init is not None)
+
+
+def learn_and_export(
+    model: Any,
+    scenario: Scenario,
+    config: RLConfig,
+    out_dir: str | os.PathLike | None,
+    *,
+    warm_start: bool,
+    callback: Any = None,
+    extra_summary: dict[str, Any] | None = None,
+) -> tuple[Any, PolicySet, dict[str, Any]]:
+    """Run ``model.learn``, export the actor, and write ``model.zip`` and ``summary.json``.
+
+    :param model: a PPO model from :func:`make_ppo` (on any VecEnv).
+    :param scenario: the scenario it trains on.
+    :param config: the run's configuration (recorded in the summary).
+    :param out_dir: where to write the policies, model and summary (``None``: nowhere).
+    :param warm_start: whether the actor was initialised from a BC policy.
+    :param callback: an SB3 callback for ``learn``.
+    :param extra_summary: more summary fields (e.g. the shield's statistics), computed after
+        training: a callable ``() -> dict`` or a dict.
+    :return: ``(model, policies, summary)``.
+    """
     start = time.perf_counter()
-    model.learn(total_timesteps=config.total_timesteps, progress_bar=config.progress)
+    model.learn(
+        total_timesteps=config.total_timesteps, callback=callback, progress_bar=config.progress
+    )
     wall = time.perf_counter() - start
     ep = list(model.ep_info_buffer)
     summary: dict[str, Any] = {
@@ -219,9 +246,11 @@ def train_rl(
         "wall_time_s": wall,
         "recent_episode_return": float(np.mean([e["r"] for e in ep])) if ep else None,
         "recent_episode_length": float(np.mean([e["l"] for e in ep])) if ep else None,
-        "warm_start": init is not None,
+        "warm_start": warm_start,
         "config": asdict(config),
     }
+    if extra_summary is not None:
+        summary.update(extra_summary() if callable(extra_summary) else extra_summary)
     policies = export_actor(model, scenario, out_dir, ego=config.ego)
     if out_dir is not None:
         out = Path(out_dir)

@@ -33,10 +33,8 @@ receives a clipped copy); this VecEnv does not change that. The applied action i
 from __future__ import annotations
 
 import os
-import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -805,8 +803,7 @@ def train_rl_shielded(
     import torch
     from stable_baselines3.common.logger import configure
 
-    from training.io import write_json
-    from training.rl import RLConfig, export_actor, make_ppo, warm_start_actor
+    from training.rl import RLConfig, learn_and_export, make_ppo, warm_start_actor
 
     config = config or RLConfig()
     torch.set_num_threads(1)
@@ -837,34 +834,24 @@ def train_rl_shielded(
         folder = None if out_dir is None else str(Path(out_dir))
         model.set_logger(configure(folder, list(log_formats)))
     callback = callback if callback is not None else ShieldStatsCallback()
-    start = time.perf_counter()
-    model.learn(
-        total_timesteps=config.total_timesteps, callback=callback, progress_bar=config.progress
+
+    def shield_summary() -> dict[str, Any]:
+        return {
+            "shield": {
+                "certificate": cert_path,
+                "mode": mode,
+                "intervention_penalty": float(intervention_penalty),
+                "buffer_action": "proposed",
+                **callback.summary(),
+            }
+        }
+
+    return learn_and_export(
+        model,
+        scenario,
+        config,
+        out_dir,
+        warm_start=init is not None,
+        callback=callback,
+        extra_summary=shield_summary,
     )
-    wall = time.perf_counter() - start
-    ep = list(model.ep_info_buffer)
-    summary: dict[str, Any] = {
-        "scenario": scenario.name,
-        "trainer": "ppo",
-        "total_timesteps": int(model.num_timesteps),
-        "wall_time_s": wall,
-        "recent_episode_return": float(np.mean([e["r"] for e in ep])) if ep else None,
-        "recent_episode_length": float(np.mean([e["l"] for e in ep])) if ep else None,
-        "warm_start": init is not None,
-        "config": asdict(config),
-        "shield": {
-            "certificate": cert_path,
-            "mode": mode,
-            "intervention_penalty": float(intervention_penalty),
-            "buffer_action": "proposed",
-            **callback.summary(),
-        },
-    }
-    policies = export_actor(model, scenario, out_dir, ego=config.ego)
-    if out_dir is not None:
-        out = Path(out_dir)
-        model.save(out / "model.zip")
-        summary["policies"] = str(out)
-        summary["sha256"] = policies.sha256()
-        write_json(out / "summary.json", summary)
-    return model, policies, summary
