@@ -100,6 +100,7 @@ class ShieldWrapper(BaseParallelWrapper):
         if not isinstance(cert, Certificate):
             cert = load_certificate(certificate)
         base = env.unwrapped
+        self._base = base
         system: MultiAgentSystem = base.system
         if cert.system.measurement != system.measurement:
             raise ValueError(
@@ -145,6 +146,12 @@ class ShieldWrapper(BaseParallelWrapper):
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self._next_radius = growth[self._pi] + growth[self._pj]
         self._next_state_radius = np.einsum("nij,nj->ni", np.abs(system.A), system.eps)
+        # identical agents (the usual case): one matrix product per step instead of einsums
+        same = all(
+            np.array_equal(m[0], m[k]) for m in (system.A, system.B, system.c)
+            for k in range(system.n_agents)
+        )  # fmt: skip
+        self._shared_dynamics = (system.A[0].T, system.B[0].T, system.c[0]) if same else None
         self._known_in_domain = False
         self._agent_pairs = [
             [p for p, pair in enumerate(self.checker.pairs) if k in pair]
@@ -170,9 +177,16 @@ class ShieldWrapper(BaseParallelWrapper):
         return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
 
     def step(self, actions: dict[str, Any]):
-        base = self.env.unwrapped
-        agents = base.possible_agents
-        proposed = np.stack([np.asarray(actions[a], dtype=np.float64) for a in agents])
+        agents = self._base.possible_agents
+        try:
+            proposed = np.array([actions[a] for a in agents], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            proposed = None
+        if proposed is None or proposed.shape != (len(agents), 2):
+            for a in agents:
+                if a not in actions or np.shape(actions[a]) != (2,):
+                    raise ValueError(f"actions[{a!r}]: expected a control of shape (2,)") from None
+            raise ValueError("actions: expected one numeric control of shape (2,) per agent")
         applied, switched, event = proposed, np.zeros(len(agents), dtype=bool), None
         if self.mode == "shield":
             applied, switched, event = self._shield(proposed)
@@ -222,7 +236,7 @@ class ShieldWrapper(BaseParallelWrapper):
     # -- the check ----------------------------------------------------------------------------
     def _measurement(self) -> NDArray[np.float64]:
         """The float64 measurement used for the check (agent 0's under independent noise)."""
-        return self.env.unwrapped.measured_state[0]
+        return self._base.core.measured[0, 0]  # the core replaces, never mutates, its arrays
 
     def _observe(self) -> None:
         start = time.perf_counter()
@@ -244,15 +258,23 @@ class ShieldWrapper(BaseParallelWrapper):
         )
 
     def _backup_actions(self) -> NDArray[np.float64]:
-        measured = self.env.unwrapped.measured_state  # (M, N, 4): M = 1 shared, N independent
+        measured = self._base.core.measured[0]  # (M, N, 4): M = 1 shared, N independent
         n = self._system.n_agents
         inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
         return self._system.clip_control(self._backup_stack(inputs))
 
+    def _next_state(self, y: NDArray, u: NDArray) -> NDArray[np.float64]:
+        """``A y + B clip(u) + c`` for every agent: the centre of the next-state box."""
+        u = np.clip(u, self._system.u_low, self._system.u_high)
+        if self._shared_dynamics is None:
+            return self._system.step(y, u)
+        a_t, b_t, c = self._shared_dynamics
+        return y @ a_t + u @ b_t + c
+
     def _predicted_in_domain(self, y: NDArray, u: NDArray, nxt=None) -> NDArray[np.bool_]:
         """Per agent: the exact next-state box (noise of ``y`` propagated) lies inside X."""
         if nxt is None:
-            nxt = self._system.step(y, u)
+            nxt = self._next_state(y, u)
         return np.all(
             (nxt - self._next_state_radius >= self._system.x_low)
             & (nxt + self._next_state_radius <= self._system.x_high),
@@ -272,7 +294,7 @@ class ShieldWrapper(BaseParallelWrapper):
         y = self._measurement()
         if not np.isfinite(proposed).all():
             bad = int(np.argwhere(~np.isfinite(proposed).all(axis=1))[0, 0])
-            agent = self.env.unwrapped.possible_agents[bad]
+            agent = self._base.possible_agents[bad]
             raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
         proposed = system.clip_control(proposed)
         certified_now = self._certified
@@ -284,7 +306,7 @@ class ShieldWrapper(BaseParallelWrapper):
         backup = None  # computed only when a proposal is refused
         u = proposed
         while True:
-            nxt = system.step(y, u)
+            nxt = self._next_state(y, u)
             unsafe = self._predicted_unsafe(nxt)
             both_backup = switched[self._pi] & switched[self._pj]
             offending = unsafe & ~(both_backup & certified_now)
@@ -318,7 +340,7 @@ class ShieldWrapper(BaseParallelWrapper):
         if shielded:
             norms = np.linalg.norm(applied - proposed, axis=1).tolist()
             intervened = switched.tolist()
-        for k, a in enumerate(self.env.unwrapped.possible_agents):
+        for k, a in enumerate(self._base.possible_agents):
             if a not in infos:
                 continue
             entry: dict[str, Any] = {
