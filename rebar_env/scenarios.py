@@ -189,6 +189,15 @@ def _static_obstacle(**kw: Any) -> Scenario:
         measurement=kw.pop("measurement", "shared"),
     )
     starts = np.array([[-8.0, 1.0], [0.0, 0.0]])
+    # Agent 1 *is* the obstacle: its domain is the single state (0, 0, 0, 0) and it is known
+    # exactly (no noise), as in the paper's Fig. 2. Left free in X, the pair could never be
+    # verified: the field steers around the world origin, not around agent 1.
+    pinned = dict(
+        x_low=system.x_low.copy(), x_high=system.x_high.copy(), eps=system.eps.copy()
+    )
+    pinned["x_low"][1] = pinned["x_high"][1] = np.concatenate([starts[1], [0.0, 0.0]])
+    pinned["eps"][1] = 0.0
+    system = replace(system, **pinned)
     max_steps = int(kw.pop("max_steps", 19))
     goals = _field_positions(starts[:1], max_steps)
     return Scenario(

@@ -354,7 +354,8 @@ def _domain_test(system: MultiAgentSystem) -> tuple[NDArray, NDArray, NDArray[np
     ``y > x_high - eps``). With ``eps = 0`` the measurement is ``clip(s)``: a value strictly inside
     proves it, one on the boundary does not, unless the component is *set by the control alone*
     (its row of ``A`` is zero, e.g. a single integrator's velocity) and every control in U puts it
-    in X, so it can never leave X whatever the state was.
+    in X, so it can never leave X whatever the state was, or its domain is a single value (a
+    pinned static agent, which the certificate assumes is there).
     """
     lo = system.x_low + system.eps
     hi = system.x_high - system.eps
@@ -371,7 +372,10 @@ def _domain_test(system: MultiAgentSystem) -> tuple[NDArray, NDArray, NDArray[np
     )
     control_set = np.all(system.A == 0.0, axis=2)
     invariant = control_set & (reach_lo >= system.x_low) & (reach_hi <= system.x_high)
-    strict = (system.eps == 0.0) & ~invariant
+    # A component whose domain is one value (a pinned, static agent, measured exactly) is taken
+    # at face value: the certificate assumes it sits there, and nothing else can be measured.
+    pinned = (system.x_low == system.x_high) & (system.eps == 0.0)
+    strict = (system.eps == 0.0) & ~invariant & ~pinned
     return lo, hi, strict
 
 

@@ -326,6 +326,16 @@ def train_bc(
         for i, (mv, ov) in enumerate(views):
             fits.append(fit)
             nets.append(fold_input_affine(fit.network, mv, ov, source=f"shared->agent_{i}"))
+    # Static agents (an obstacle that never moves) get an exactly zero output layer: a fitted
+    # network only approximates zero (about 1e-8), and a drifting "static" agent would leave its
+    # pinned domain, which the verifier and the online check rely on.
+    for i in scenario.static_agents:
+        net = nets[i]
+        nets[i] = ReLUNetwork(
+            net.weights[:-1] + (np.zeros_like(net.weights[-1]),),
+            net.biases[:-1] + (np.zeros_like(net.biases[-1]),),
+            source=f"static agent_{i}",
+        )
     wall = time.perf_counter() - start
     policies = PolicySet.for_system(nets, sys_)
     agents = []

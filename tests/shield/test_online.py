@@ -84,7 +84,7 @@ def test_touching_sets_are_not_certified_by_either_backend():
 )
 def test_exact_never_certifies_a_box_that_meets_the_rbpoa(seed, k, rx, ry):
     rng = np.random.default_rng(seed)
-    system = make_scenario("static-obstacle", eps=[rx / 2, ry / 2, 0.0, 0.0]).system
+    system = make_scenario("circle-swap", n_agents=2, eps=[rx / 2, ry / 2, 0.0, 0.0]).system
     dirs, offs = random_rbpoa(rng, k)
     chk = OnlineChecker(system, [PairSets((0, 1), (dirs,), (offs,), (False,))])
     y = np.zeros((64, 2, 4))
