@@ -250,6 +250,22 @@ class OnlineChecker:
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), c.shape[1:])
         return self._intersects_exact(c, steps, r)
 
+    def box_tester(self, radius: ArrayLike, *, steps: int = 1):
+        """A fast ``center (B, P, 2) -> (B, P) hits`` test for boxes of fixed half-widths.
+
+        The same test as :meth:`intersects_box`, with the thresholds for ``radius`` computed once
+        (the runtime shield calls it several times per step with the same radius).
+        """
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(self.pairs), 2)).copy()
+        threshold = self._thresholds(r)[:steps]
+        dx, dy = self._dx[:steps], self._dy[:steps]
+
+        def hits(center: NDArray[np.float64]) -> NDArray[np.bool_]:
+            cx, cy = center[:, None, :, 0, None], center[:, None, :, 1, None]
+            return ~(cx * dx + cy * dy < threshold).any(-1).all(axis=1)
+
+        return hits
+
     def _intersects_exact(
         self, center: NDArray, steps: int, radius: NDArray | None = None
     ) -> NDArray[np.bool_]:

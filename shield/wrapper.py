@@ -153,6 +153,9 @@ class ShieldWrapper(BaseParallelWrapper):
         )  # fmt: skip
         self._shared_dynamics = (system.A[0].T, system.B[0].T, system.c[0]) if same else None
         self._known_in_domain = False
+        self._predict_hits = self._predict.box_tester(self._next_radius, steps=2)
+        self._no_switch = np.zeros(system.n_agents, dtype=bool)
+        self._no_switch.flags.writeable = False
         self._agent_pairs = [
             [p for p, pair in enumerate(self.checker.pairs) if k in pair]
             for k in range(system.n_agents)
@@ -187,7 +190,7 @@ class ShieldWrapper(BaseParallelWrapper):
                 if a not in actions or np.shape(actions[a]) != (2,):
                     raise ValueError(f"actions[{a!r}]: expected a control of shape (2,)") from None
             raise ValueError("actions: expected one numeric control of shape (2,) per agent")
-        applied, switched, event = proposed, np.zeros(len(agents), dtype=bool), None
+        applied, switched, event = proposed, self._no_switch, None
         if self.mode == "shield":
             applied, switched, event = self._shield(proposed)
             actions = {a: applied[k] for k, a in enumerate(agents)}
@@ -199,19 +202,20 @@ class ShieldWrapper(BaseParallelWrapper):
         next_in_domain = not self._outside and bool(self._next_in_domain.all())
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
-        if self.intervention_penalty and switched.any():
-            for k, a in enumerate(agents):
-                if switched[k] and a in rewards:
-                    rewards[a] -= self.intervention_penalty
         t = self._totals
         t["steps"] += 1
-        t["interventions"] += int(switched.any())
-        t["agent_interventions"] += int(switched.sum())
-        t["no_certified_option"] += int(event == "no_certified_option")
-        t["collisions"] += int(any(info.get("cost", 0.0) > 0 for info in infos.values()))
+        if self.mode == "shield" and switched.any():
+            if self.intervention_penalty:
+                for k, a in enumerate(agents):
+                    if switched[k] and a in rewards:
+                        rewards[a] -= self.intervention_penalty
+            t["interventions"] += 1
+            t["agent_interventions"] += int(switched.sum())
+        t["no_certified_option"] += event == "no_certified_option"
+        t["collisions"] += bool(self._base.core.pair_collided[0].any())
         self._observe()
         infos = self._annotate(infos, proposed, applied, switched, event)
-        if any(terms.values()) or any(truncs.values()):
+        if not self.env.agents:  # the episode ended (terminated or truncated)
             for a in infos:
                 infos[a]["shield_episode"] = dict(t)
         return obs, rewards, terms, truncs, infos
@@ -287,7 +291,7 @@ class ShieldWrapper(BaseParallelWrapper):
         :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
         """
         center = (nxt[self._pj, POSITION] - nxt[self._pi, POSITION])[None]
-        return self._predict.intersects_box(center, self._next_radius, steps=2)[0]
+        return self._predict_hits(center)[0]
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         system = self._system

@@ -186,3 +186,15 @@ def test_bad_backend_and_steps_raise():
         chk.check(np.zeros(8), backend="gurobi")
     with pytest.raises(ValueError, match="steps"):
         chk.check(np.zeros(8), steps=2)
+
+
+def test_box_tester_matches_intersects_box():
+    system = make_scenario("circle-swap", n_agents=4).system
+    rng = np.random.default_rng(11)
+    chk = checker_for(system, rng, steps=2)
+    radius = rng.uniform(0.0, 1.0, size=(len(system.pairs), 2))
+    center = rng.uniform(-5, 5, size=(500, len(system.pairs), 2))
+    for steps in (1, 2):
+        fast = chk.box_tester(radius, steps=steps)(center)
+        assert np.array_equal(fast, chk.intersects_box(center, radius, steps=steps))
+        assert 0 < fast.mean() < 1
