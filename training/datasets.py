@@ -178,6 +178,14 @@ def load_dataset(path: str | os.PathLike, scenario: Scenario | None = None) -> D
     return ds
 
 
+def _resolve_expert(expert: Policy | str, scenario: Scenario) -> tuple[Policy, str]:
+    """The expert policy and the name to record for it (``"default"``: the scenario's)."""
+    if isinstance(expert, str):
+        name = scenario.expert if expert in ("default", "") else expert
+        return get_expert(expert, scenario), name
+    return expert, getattr(expert, "name", "custom")
+
+
 def _label(expert: Policy, obs: NDArray[np.float32], n_agents: int) -> NDArray[np.float32]:
     """Expert controls ``(b, N, 2)`` for observations ``(b, K, D)``."""
     joint = np.broadcast_to(obs, (obs.shape[0], n_agents, obs.shape[2]))
@@ -210,10 +218,7 @@ def collect_uniform(
         raise ValueError(f"label: expected 'measurement' or 'state', got {label!r}")
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size: need a whole number >= 1, got {chunk_size!r}")
-    expert_name = expert if isinstance(expert, str) else getattr(expert, "name", "custom")
-    if isinstance(expert, str):
-        expert_name = scenario.expert if expert in ("default", "") else expert
-        expert = get_expert(expert, scenario)
+    expert, expert_name = _resolve_expert(expert, scenario)
     sys_ = scenario.system
     n, d = sys_.n_agents, sys_.joint_state_dim
     k = 1 if sys_.measurement == "shared" else n
@@ -281,10 +286,7 @@ def collect_rollouts(
         raise ValueError(f"n_episodes: need a whole number >= 1, got {n_episodes!r}")
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta: must be in [0, 1], got {beta!r}")
-    expert_name = expert if isinstance(expert, str) else getattr(expert, "name", "custom")
-    if isinstance(expert, str):
-        expert_name = scenario.expert if expert in ("default", "") else expert
-        expert = get_expert(expert, scenario)
+    expert, expert_name = _resolve_expert(expert, scenario)
     sys_ = scenario.system
     n, d = sys_.n_agents, sys_.joint_state_dim
     shared = sys_.measurement == "shared"

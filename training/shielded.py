@@ -136,6 +136,24 @@ def load_backup(cert: Certificate, cert_path: str | os.PathLike | None = None) -
     return nets
 
 
+
+def resolve_certificate(
+    certificate: Certificate | str | os.PathLike,
+    scenario: Scenario,
+    backup: Sequence[ReLUNetwork] | None = None,
+) -> tuple[Certificate, Sequence[ReLUNetwork], str | os.PathLike | None]:
+    """``(certificate, backup policies, certificate path or None)`` from a path or an object.
+
+    :raises FileNotFoundError, ValueError: see :func:`open_certificate` and :func:`load_backup`.
+    """
+    cert_path = None
+    if not isinstance(certificate, Certificate):
+        cert_path = certificate
+        certificate = open_certificate(certificate, scenario)
+    if backup is None:
+        backup = load_backup(certificate, cert_path)
+    return certificate, backup, cert_path
+
 def make_shielded_env(
     scenario: Scenario,
     certificate: Certificate | str | os.PathLike,
@@ -161,12 +179,7 @@ def make_shielded_env(
 
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
-    cert_path = None
-    if not isinstance(certificate, Certificate):
-        cert_path = certificate
-        certificate = open_certificate(certificate, scenario)
-    if backup is None:
-        backup = load_backup(certificate, cert_path)
+    certificate, backup, cert_path = resolve_certificate(certificate, scenario, backup)
     env = parallel_env(scenario, **env_kwargs)
     return ShieldWrapper(
         env,
@@ -377,12 +390,10 @@ def compare_shielded(
     :param kwargs: more :func:`shielded_rollouts` arguments (``backup``, ``horizon``, ...).
     :return: ``{"unshielded": metrics, "shielded": metrics, ...}``.
     """
-    cert_path = None
-    if not isinstance(certificate, Certificate):
-        cert_path = str(certificate)
-        certificate = open_certificate(certificate, scenario)
-    if kwargs.get("backup") is None:
-        kwargs["backup"] = load_backup(certificate, cert_path)
+    certificate, kwargs["backup"], cert_path = resolve_certificate(
+        certificate, scenario, kwargs.get("backup")
+    )
+    cert_path = None if cert_path is None else str(cert_path)
     runs = {
         name: shielded_rollouts(scenario, policy, certificate, mode, n_episodes, seed, **kwargs)
         for name, mode in (("unshielded", "flag"), ("shielded", "shield"))
@@ -510,12 +521,7 @@ class ShieldedVecEnv(VecEnv):
         from training.vec_env import RebarVecEnv
 
         template = RebarVecEnv(scenario, 1, ego=ego)  # the spaces (and the limits check)
-        cert_path = None
-        if not isinstance(certificate, Certificate):
-            cert_path = certificate
-            certificate = open_certificate(certificate, scenario)
-        if backup is None:
-            backup = load_backup(certificate, cert_path)
+        certificate, backup, cert_path = resolve_certificate(certificate, scenario, backup)
         self.scenario = scenario
         self.certificate = certificate
         self.mode = mode
@@ -807,10 +813,8 @@ def train_rl_shielded(
 
     config = config or RLConfig()
     torch.set_num_threads(1)
-    cert_path = None
-    if not isinstance(certificate, Certificate):
-        cert_path = str(certificate)
-        certificate = open_certificate(certificate, scenario)
+    certificate, backup, cert_path = resolve_certificate(certificate, scenario)
+    cert_path = None if cert_path is None else str(cert_path)
     venv = VecMonitor(
         ShieldedVecEnv(
             scenario,
@@ -821,7 +825,7 @@ def train_rl_shielded(
             mode=mode,
             intervention_penalty=intervention_penalty,
             horizon=horizon,
-            backup=load_backup(certificate, cert_path),
+            backup=backup,
         )
     )
     model = make_ppo(scenario, config)
