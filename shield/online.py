@@ -150,6 +150,14 @@ class OnlineChecker:
         eps_pos = system.eps[:, POSITION]
         self._radius = eps_pos[self._pi] + eps_pos[self._pj]  # (P, 2)
         self._facet_threshold = self._thresholds(self._radius)
+        # the single-state path as one batched product per pair: (P, 2) @ (P, 2, steps * K)
+        n_steps_, n_pairs_, n_facets_ = self._offs.shape
+        self._dirs_pt = np.ascontiguousarray(
+            np.transpose(self._dirs, (1, 3, 0, 2)).reshape(n_pairs_, 2, n_steps_ * n_facets_)
+        )
+        self._threshold_pt = np.ascontiguousarray(
+            np.transpose(self._facet_threshold, (1, 0, 2)).reshape(n_pairs_, -1)
+        )
         self._threshold_cache: dict[bytes, NDArray[np.float64]] = {}
         lo, hi, strict = _domain_test(system)
         # one strict test for both kinds: a non-strict bound moves out by one float
@@ -203,8 +211,10 @@ class OnlineChecker:
 
         :return: ``(certified (P,), outside_domain)``.
         """
-        center = (x[self._pj, :2] - x[self._pi, :2])[None]
-        hits = self._intersects_exact(center, steps)[0]
+        center = x[self._pj, :2] - x[self._pi, :2]  # (P, 2)
+        dots = np.matmul(center[:, None, :], self._dirs_pt)[:, 0]  # (P, steps * K)
+        separated = (dots < self._threshold_pt).reshape(len(self._pi), self.n_steps, -1)
+        hits = ~separated[:, :steps].any(-1).all(-1)
         outside = not assume_in_domain and not bool(
             ((x > self._open_lo) & (x < self._open_hi)).all()
         )
@@ -256,13 +266,19 @@ class OnlineChecker:
         The same test as :meth:`intersects_box`, with the thresholds for ``radius`` computed once
         (the runtime shield calls it several times per step with the same radius).
         """
-        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(self.pairs), 2)).copy()
-        threshold = self._thresholds(r)[:steps]
-        dx, dy = self._dx[:steps], self._dy[:steps]
+        n_pairs = len(self.pairs)
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n_pairs, 2)).copy()
+        threshold = np.ascontiguousarray(
+            np.transpose(self._thresholds(r)[:steps], (1, 0, 2)).reshape(n_pairs, -1)
+        )  # (P, steps * K)
+        dirs = np.ascontiguousarray(
+            np.transpose(self._dirs[:steps], (1, 3, 0, 2)).reshape(n_pairs, 2, -1)
+        )  # (P, 2, steps * K)
 
         def hits(center: NDArray[np.float64]) -> NDArray[np.bool_]:
-            cx, cy = center[:, None, :, 0, None], center[:, None, :, 1, None]
-            return ~(cx * dx + cy * dy < threshold).any(-1).all(axis=1)
+            dots = np.matmul(center[:, :, None, :], dirs)[:, :, 0]  # (B, P, steps * K)
+            separated = (dots < threshold).reshape(center.shape[0], n_pairs, steps, -1)
+            return ~separated.any(-1).all(-1)
 
         return hits
 

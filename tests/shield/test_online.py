@@ -198,3 +198,16 @@ def test_box_tester_matches_intersects_box():
         fast = chk.box_tester(radius, steps=steps)(center)
         assert np.array_equal(fast, chk.intersects_box(center, radius, steps=steps))
         assert 0 < fast.mean() < 1
+
+
+def test_check_one_matches_check():
+    system = make_scenario("circle-swap", n_agents=5).system
+    rng = np.random.default_rng(12)
+    chk = checker_for(system, rng, steps=3, empty_share=0.2)
+    y = random_measurements(system, rng, 300)
+    for steps in (1, 2, 3):
+        batch = chk.check(y, steps=steps)
+        for b in range(0, 300, 7):
+            certified, outside = chk.check_one(y[b], steps=steps)
+            assert np.array_equal(certified, batch.certified[b])
+            assert outside == bool(batch.outside_domain[b].any())
