@@ -588,10 +588,9 @@ class ShieldedVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         """Store the proposed actions ``(B * N, 2)`` for :meth:`step_wait`."""
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2):
-            raise ValueError(f"actions: expected shape ({self.num_envs}, 2), got {a.shape}")
-        self._actions = a.reshape(self.n_envs, self.n_agents, 2)
+        from training.vec_env import slot_actions
+
+        self._actions = slot_actions(actions, self.n_envs, self.n_agents)
 
     def step_wait(self) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], list]:
         """Step every env through its shield, auto-reset finished ones."""

@@ -31,6 +31,14 @@ from training.policies import ego_transform
 __all__ = ["RebarVecEnv", "make_vec_env"]
 
 
+def slot_actions(actions: np.ndarray, n_envs: int, n_agents: int) -> NDArray[np.float64]:
+    """SB3's ``(B * N, 2)`` slot actions as ``(B, N, 2)``; ``ValueError`` on a wrong shape."""
+    a = np.asarray(actions, dtype=np.float64)
+    if a.shape != (n_envs * n_agents, 2):
+        raise ValueError(f"actions: expected shape ({n_envs * n_agents}, 2), got {a.shape}")
+    return a.reshape(n_envs, n_agents, 2)
+
+
 class RebarVecEnv(VecEnv):
     """SB3 vectorised env: ``n_envs`` batched copies of ``scenario``, one slot per agent.
 
@@ -109,10 +117,7 @@ class RebarVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         """Store the actions ``(B * N, 2)`` for :meth:`step_wait`."""
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2):
-            raise ValueError(f"actions: expected shape ({self.num_envs}, 2), got {a.shape}")
-        self._actions = a.reshape(self.n_envs, self.n_agents, 2)
+        self._actions = slot_actions(actions, self.n_envs, self.n_agents)
 
     def step_wait(self) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], list]:
         """Step, auto-reset finished environments, return ``(obs, rewards, dones, infos)``."""
