@@ -13,10 +13,8 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 import rebar_env
-from rebar_env import unit_directions
-from shield.certificate import build_certificate, load_certificate, write_certificate
+from shield.certificate import load_certificate
 from shield.network import ReLUNetwork, load_network
-from shield.rebar import verify_pair
 from shield.wrapper import ShieldWrapper
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
@@ -24,17 +22,9 @@ POLICIES = SHARED / "reference" / "rebar-policies" / "single_integrator"
 
 
 @pytest.fixture(scope="module")
-def cert_path(tmp_path_factory) -> Path:
-    paths = [POLICIES / f"avoid_agent_{a}_19.npz" for a in (1, 2)]
-    if not all(p.is_file() for p in paths):
-        pytest.skip(f"shared reference policies not found in {POLICIES}")
-    system = rebar_env.make_scenario("rvo-pair-si").system
-    nets = [load_network(p, input_dim=8) for p in paths]
-    directions = unit_directions(8)
-    result = verify_pair(system, nets, 0, 1, directions, steps=1, time_limit=2.0)
-    out = tmp_path_factory.mktemp("cert") / "cert.json"
-    write_certificate(out, build_certificate(system, nets, paths, directions, [result]))
-    return out
+def cert_path(si_certificate) -> Path:
+    """The session's certificate of the paper's single-integrator pair (tests/conftest.py)."""
+    return si_certificate
 
 
 def _backup_actions(wrapper: ShieldWrapper, obs: dict) -> dict:
