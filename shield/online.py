@@ -211,16 +211,22 @@ class OnlineChecker:
 
         :return: ``(certified (P,), outside_domain)``.
         """
-        center = x[self._pj, :2] - x[self._pi, :2]  # (P, 2)
+        pos = x[:, POSITION]
+        center = pos.take(self._pj, axis=0)  # (P, 2)
+        center -= pos.take(self._pi, axis=0)
         dots = np.matmul(center[:, None, :], self._dirs_pt)[:, 0]  # (P, steps * K)
-        separated = (dots < self._threshold_pt).reshape(len(self._pi), self.n_steps, -1)
-        hits = ~separated[:, :steps].any(-1).all(-1)
+        separated = dots < self._threshold_pt
+        if self.n_steps == 1:
+            missed = separated.any(-1)
+        else:
+            missed = separated.reshape(len(self._pi), self.n_steps, -1)[:, :steps]
+            missed = missed.any(-1).all(-1)
         outside = not assume_in_domain and not bool(
             ((x > self._open_lo) & (x < self._open_hi)).all()
         )
         if outside:
-            return np.zeros_like(hits), True
-        return ~hits, False
+            return np.zeros_like(missed), True
+        return missed, False
 
     def check_polytope(self, pair: int, A: ArrayLike, b: ArrayLike, *, steps: int = 1) -> bool:
         """Whether the polytope ``A Delta <= b`` (an estimator's uncertainty set for the relative
@@ -264,7 +270,8 @@ class OnlineChecker:
         """A fast ``center (B, P, 2) -> (B, P) hits`` test for boxes of fixed half-widths.
 
         The same test as :meth:`intersects_box`, with the thresholds for ``radius`` computed once
-        (the runtime shield calls it several times per step with the same radius).
+        (the runtime shield calls it several times per step with the same radius). A single
+        ``center (P, 2)`` gives ``(P,)``.
         """
         n_pairs = len(self.pairs)
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n_pairs, 2)).copy()
@@ -276,6 +283,11 @@ class OnlineChecker:
         )  # (P, 2, steps * K)
 
         def hits(center: NDArray[np.float64]) -> NDArray[np.bool_]:
+            if center.ndim == 2:  # one state: (P, 1, 2) @ (P, 2, steps * K)
+                separated = np.matmul(center[:, None, :], dirs)[:, 0] < threshold
+                if steps == 1:
+                    return ~separated.any(-1)
+                return ~separated.reshape(n_pairs, steps, -1).any(-1).all(-1)
             dots = np.matmul(center[:, :, None, :], dirs)[:, :, 0]  # (B, P, steps * K)
             separated = (dots < threshold).reshape(center.shape[0], n_pairs, steps, -1)
             return ~separated.any(-1).all(-1)

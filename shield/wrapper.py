@@ -160,6 +160,8 @@ class ShieldWrapper(BaseParallelWrapper):
             [p for p, pair in enumerate(self.checker.pairs) if k in pair]
             for k in range(system.n_agents)
         ]
+        self._agents = list(base.possible_agents)  # fixed for the env's lifetime
+        self._u_low, self._u_high = system.u_low, system.u_high
         self._totals: dict[str, float] = {}
         self._certified: NDArray[np.bool_] | None = None  # per pair, for the current state
         self._outside = False
@@ -180,7 +182,7 @@ class ShieldWrapper(BaseParallelWrapper):
         return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
 
     def step(self, actions: dict[str, Any]):
-        agents = self._base.possible_agents
+        agents = self._agents
         try:
             proposed = np.array([actions[a] for a in agents], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
@@ -193,7 +195,7 @@ class ShieldWrapper(BaseParallelWrapper):
         applied, switched, event = proposed, self._no_switch, None
         if self.mode == "shield":
             applied, switched, event = self._shield(proposed)
-            actions = {a: applied[k] for k, a in enumerate(agents)}
+            actions = dict(zip(agents, applied, strict=True))  # the rows of ``applied``
         # The true state is in X now (proved by the measurement or by the last prediction); if
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
@@ -204,7 +206,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self._known_in_domain = next_in_domain and self.track_domain
         t = self._totals
         t["steps"] += 1
-        if self.mode == "shield" and switched.any():
+        if switched is not self._no_switch and switched.any():
             if self.intervention_penalty:
                 for k, a in enumerate(agents):
                     if switched[k] and a in rewards:
@@ -257,9 +259,8 @@ class ShieldWrapper(BaseParallelWrapper):
             self._certified = result.certified[0]
             self._outside = bool(result.outside_domain[0].any())
         self._latency_us = 1e6 * (time.perf_counter() - start)
-        self._totals["certified_steps"] = self._totals.get("certified_steps", 0) + int(
-            self._certified.all()
-        )
+        t = self._totals
+        t["certified_steps"] = t.get("certified_steps", 0) + int(self._certified.all())
 
     def _backup_actions(self) -> NDArray[np.float64]:
         measured = self._base.core.measured[0]  # (M, N, 4): M = 1 shared, N independent
@@ -267,13 +268,21 @@ class ShieldWrapper(BaseParallelWrapper):
         inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
         return self._system.clip_control(self._backup_stack(inputs))
 
-    def _next_state(self, y: NDArray, u: NDArray) -> NDArray[np.float64]:
-        """``A y + B clip(u) + c`` for every agent: the centre of the next-state box."""
-        u = np.clip(u, self._system.u_low, self._system.u_high)
+    def _next_state(self, y: NDArray, u: NDArray, clipped: bool = False) -> NDArray[np.float64]:
+        """``A y + B clip(u) + c`` for every agent: the centre of the next-state box.
+
+        :param clipped: ``u`` is already in U (skips the clip).
+        """
+        if not clipped:
+            u = np.minimum(u, self._u_high)  # == clip(u, U) for u without NaN, as the core does
+            np.maximum(u, self._u_low, out=u)
         if self._shared_dynamics is None:
             return self._system.step(y, u)
         a_t, b_t, c = self._shared_dynamics
-        return y @ a_t + u @ b_t + c
+        nxt = y @ a_t
+        nxt += u @ b_t
+        nxt += c
+        return nxt
 
     def _predicted_in_domain(self, y: NDArray, u: NDArray, nxt=None) -> NDArray[np.bool_]:
         """Per agent: the exact next-state box (noise of ``y`` propagated) lies inside X."""
@@ -290,39 +299,58 @@ class ShieldWrapper(BaseParallelWrapper):
 
         :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
         """
-        center = (nxt[self._pj, POSITION] - nxt[self._pi, POSITION])[None]
-        return self._predict_hits(center)[0]
+        pos = nxt[:, POSITION]
+        center = pos.take(self._pj, axis=0)
+        center -= pos.take(self._pi, axis=0)
+        return self._predict_hits(center)
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
-        system = self._system
-        y = self._measurement()
+        """The applied actions, the switched agents and the event for the learner's ``proposed``.
+
+        The first pass of the fixed point (nothing switched yet) is done here; the usual outcome,
+        nothing offends, returns at once without the backup policies. Otherwise
+        :meth:`_switch` grows the switched set from that first pass.
+        """
         if not np.isfinite(proposed).all():
             bad = int(np.argwhere(~np.isfinite(proposed).all(axis=1))[0, 0])
-            agent = self._base.possible_agents[bad]
+            agent = self._agents[bad]
             raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
-        proposed = system.clip_control(proposed)
-        certified_now = self._certified
-        n = system.n_agents
+        u = np.minimum(proposed, self._u_high)  # == system.clip_control, once
+        np.maximum(u, self._u_low, out=u)
         if self._outside:
             # The measurement no longer bounds the true state: nothing can be predicted.
+            n = self._system.n_agents
             return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
+        y = self._measurement()
+        nxt = self._next_state(y, u, clipped=True)
+        unsafe = self._predicted_unsafe(nxt)
+        # a learner's action that would take its agent out of X is refused too: the
+        # certificate (and the prediction at the next step) only hold inside X
+        in_domain = self._predicted_in_domain(y, u, nxt)
+        if not unsafe.any() and in_domain.all():
+            self._next_in_domain = in_domain
+            return u, self._no_switch, None
+        return self._switch(y, u, unsafe, in_domain)
+
+    def _switch(
+        self, y: NDArray, proposed: NDArray, unsafe: NDArray[np.bool_], in_domain: NDArray[np.bool_]
+    ) -> tuple[NDArray, NDArray[np.bool_], str | None]:
+        """Grow the set of agents on backup to a fixed point, from the first pass's refusal.
+
+        :param proposed: the clipped proposals; ``unsafe`` and ``in_domain`` their prediction.
+        """
+        n = self._system.n_agents
+        certified_now = self._certified
         switched = np.zeros(n, dtype=bool)
-        backup = None  # computed only when a proposal is refused
+        backup = self._backup_actions()
         u = proposed
         while True:
-            nxt = self._next_state(y, u)
-            unsafe = self._predicted_unsafe(nxt)
             both_backup = switched[self._pi] & switched[self._pj]
             offending = unsafe & ~(both_backup & certified_now)
-            # a learner's action that would take its agent out of X is refused too: the
-            # certificate (and the prediction at the next step) only hold inside X
-            in_domain = self._predicted_in_domain(y, u, nxt)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
                 self._next_in_domain = in_domain
                 return u, switched, None
-            if backup is None:
-                backup = self._backup_actions()
             grown = switched | leaving
             grown[self._pi[offending]] = True
             grown[self._pj[offending]] = True
@@ -330,40 +358,52 @@ class ShieldWrapper(BaseParallelWrapper):
                 return backup, np.ones(n, dtype=bool), "no_certified_option"
             switched = grown
             u = np.where(switched[:, None], backup, proposed)
+            nxt = self._next_state(y, u, clipped=True)  # backup and proposals are in U
+            unsafe = self._predicted_unsafe(nxt)
+            in_domain = self._predicted_in_domain(y, u, nxt)
 
     def _annotate(self, infos, proposed, applied, switched, event):
-        pairs = self.checker.pairs
-        uncertified = ~self._certified
-        if uncertified.any():
-            bad = uncertified.tolist()
-            per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
-        else:
+        """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
+        certified = self._certified
+        if certified.all():
             per_agent = [[] for _ in self._agent_pairs]
-        outside = self._outside
-        shielded = self.mode == "shield" and proposed is not None
-        if shielded:
-            norms = np.linalg.norm(applied - proposed, axis=1).tolist()
-            intervened = switched.tolist()
-        for k, a in enumerate(self._base.possible_agents):
-            if a not in infos:
-                continue
-            entry: dict[str, Any] = {
-                "certified": not per_agent[k],
-                "uncertified_pairs": per_agent[k],
-                "outside_domain": outside,
-                "latency_us": self._latency_us,
-            }
-            if shielded:
-                entry.update(
-                    shield_intervened=intervened[k],
-                    proposed_action=proposed[k],
-                    applied_action=applied[k],
-                    correction_norm=norms[k],
-                    event=event,
-                )
-            infos[a]["shield"] = entry
+        else:
+            pairs = self.checker.pairs
+            bad = (~certified).tolist()
+            per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
+        outside, latency = self._outside, self._latency_us
+        if self.mode != "shield" or proposed is None:
+            for a, mine in zip(self._agents, per_agent, strict=True):
+                info = infos.get(a)
+                if info is not None:
+                    info["shield"] = {
+                        "certified": not mine,
+                        "uncertified_pairs": mine,
+                        "outside_domain": outside,
+                        "latency_us": latency,
+                    }
+            return infos
+        diff = applied - proposed
+        diff *= diff
+        norms = np.sqrt(np.add.reduce(diff, axis=1)).tolist()  # == np.linalg.norm(., axis=1)
+        rows = zip(
+            self._agents, per_agent, switched.tolist(), proposed, applied, norms, strict=True
+        )
+        for a, mine, intervened, prop, app, norm in rows:
+            info = infos.get(a)
+            if info is not None:
+                info["shield"] = {
+                    "certified": not mine,
+                    "uncertified_pairs": mine,
+                    "outside_domain": outside,
+                    "latency_us": latency,
+                    "shield_intervened": intervened,
+                    "proposed_action": prop,
+                    "applied_action": app,
+                    "correction_norm": norm,
+                    "event": event,
+                }
         return infos
-
 
 
 def load_certified_policies(certificate: Certificate) -> list[ReLUNetwork]:

@@ -1,0 +1,195 @@
+"""The shield's fast paths give exactly what the general fixed-point loop gives.
+
+``ReferenceShield`` is the wrapper with the shield step and the info annotation of the general
+path (the implementation before the fast paths: every step runs the switching loop from an empty
+switched set, clips twice, builds the infos key by key). Both wrappers see the same episodes and
+the same proposals, a mix that reaches every outcome (accepted, overridden, no certified option,
+outside the domain), and must agree on every applied action, reward and info.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import rebar_env
+from rebar_env import Polygon, unit_directions
+from shield.certificate import build_certificate, write_certificate
+from shield.network import ReLUNetwork, save_network
+from shield.rebar import step_verified_safe
+from shield.wrapper import ShieldWrapper
+
+
+class ReferenceShield(ShieldWrapper):
+    """The general path: the switching loop on every step, no shortcuts."""
+
+    def _predicted_unsafe(self, nxt):
+        center = (nxt[self._pj, :2] - nxt[self._pi, :2])[None]
+        return self._predict_hits(center)[0]  # the batched test
+
+    def _shield(self, proposed):
+        system = self._system
+        y = self._measurement()
+        if not np.isfinite(proposed).all():
+            bad = int(np.argwhere(~np.isfinite(proposed).all(axis=1))[0, 0])
+            agent = self._base.possible_agents[bad]
+            raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
+        proposed = system.clip_control(proposed)
+        certified_now = self._certified
+        n = system.n_agents
+        if self._outside:
+            return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
+        switched = np.zeros(n, dtype=bool)
+        backup = None
+        u = proposed
+        while True:
+            nxt = self._next_state(y, u)
+            unsafe = self._predicted_unsafe(nxt)
+            both_backup = switched[self._pi] & switched[self._pj]
+            offending = unsafe & ~(both_backup & certified_now)
+            in_domain = self._predicted_in_domain(y, u, nxt)
+            leaving = ~in_domain & ~switched
+            if not offending.any() and not leaving.any():
+                self._next_in_domain = in_domain
+                return u, switched, None
+            if backup is None:
+                backup = self._backup_actions()
+            grown = switched | leaving
+            grown[self._pi[offending]] = True
+            grown[self._pj[offending]] = True
+            if np.array_equal(grown, switched):
+                return backup, np.ones(n, dtype=bool), "no_certified_option"
+            switched = grown
+            u = np.where(switched[:, None], backup, proposed)
+
+    def _annotate(self, infos, proposed, applied, switched, event):
+        pairs = self.checker.pairs
+        uncertified = ~self._certified
+        bad = uncertified.tolist()
+        per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
+        shielded = self.mode == "shield" and proposed is not None
+        if shielded:
+            norms = np.linalg.norm(applied - proposed, axis=1).tolist()
+            intervened = switched.tolist()
+        for k, a in enumerate(self._base.possible_agents):
+            if a not in infos:
+                continue
+            entry: dict[str, Any] = {
+                "certified": not per_agent[k],
+                "uncertified_pairs": per_agent[k],
+                "outside_domain": self._outside,
+                "latency_us": self._latency_us,
+            }
+            if shielded:
+                entry.update(
+                    shield_intervened=intervened[k],
+                    proposed_action=proposed[k],
+                    applied_action=applied[k],
+                    correction_norm=norms[k],
+                    event=event,
+                )
+            infos[a]["shield"] = entry
+        return infos
+
+
+def _box_certificate(folder: Path, n_agents: int, radius: float) -> Path:
+    """Box RBPOAs for every pair of ``circle-swap`` and braking, slightly random backups.
+
+    Not a verified certificate: only the shield's bookkeeping is compared here.
+    """
+    system = rebar_env.make_scenario("circle-swap", n_agents=n_agents).system
+    rng = np.random.default_rng(3)
+    d_in = system.joint_state_dim
+    nets, paths = [], []
+    for a in range(n_agents):
+        # brake (u = -v, as relu(v) - relu(-v)) plus a little of 8 random units
+        w1, w2 = rng.normal(size=(12, d_in)) * 0.3, rng.normal(size=(2, 12)) * 0.05
+        w1[:4] = 0.0
+        w1[[0, 1, 2, 3], [4 * a + 2, 4 * a + 2, 4 * a + 3, 4 * a + 3]] = (1.0, -1.0, 1.0, -1.0)
+        w2[:, :4] = ((-1.0, 1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 1.0))
+        net = ReLUNetwork((w1, w2), (np.zeros(12), np.zeros(2)))
+        paths.append(str(save_network(net, folder / f"agent_{a}.npz")))
+        nets.append(net)
+    dirs = unit_directions(16)
+    offs = Polygon.box(radius).support(dirs).tolist()
+    safe = step_verified_safe(system.collision, dirs, offs, False)
+    step = {"directions": dirs.tolist(), "offsets": offs, "empty": False,
+            "status": ["optimal"] * len(dirs), "verified_safe": safe}  # fmt: skip
+    pairs = [
+        {"agents": [i, j], "steps": [step], "seconds": 0.0, "verified_safe": safe}
+        for i, j in system.pairs
+    ]
+    out = folder / "certificate.json"
+    write_certificate(out, build_certificate(system, nets, paths, dirs, pairs))
+    return out
+
+
+def _same(x: Any, y: Any) -> bool:
+    """Equal values (arrays element-wise), types and keys; ``latency_us`` is a timing."""
+    if isinstance(x, dict):
+        return (
+            isinstance(y, dict)
+            and x.keys() == y.keys()
+            and all(k == "latency_us" or _same(x[k], y[k]) for k in x)
+        )
+    if isinstance(x, (tuple, list)):
+        return type(x) is type(y) and len(x) == len(y) and all(map(_same, x, y))
+    if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+        return np.array_equal(x, y)
+    return type(x) is type(y) and x == y
+
+
+def _proposal(rng: np.random.Generator, env: ShieldWrapper, kind: int) -> dict:
+    """Zero (accepted), toward the centre (conflicts: overrides), small or large random ones."""
+    n = len(env.possible_agents)
+    if kind == 0:
+        u = np.zeros((n, 2))
+    elif kind == 1:
+        pos = env.unwrapped.core.state[0][:, :2]
+        u = -pos / np.linalg.norm(pos, axis=1, keepdims=True) + 0.3 * rng.uniform(-1, 1, (n, 2))
+    else:
+        u = (0.3, 1.5)[kind - 2] * rng.uniform(-1.0, 1.0, (n, 2))
+    return dict(zip(env.possible_agents, u, strict=True))
+
+
+@pytest.mark.parametrize(("mode", "track_domain"), [("shield", True), ("shield", False),
+                                                    ("flag", True)])  # fmt: skip
+def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
+    n = 5
+    cert = _box_certificate(tmp_path, n, radius=1.2)
+
+    def make(cls):
+        env = rebar_env.parallel_env("circle-swap", n_agents=n, max_steps=60)
+        return cls(env, cert, mode=mode, track_domain=track_domain)
+
+    fast, ref = make(ShieldWrapper), make(ReferenceShield)
+    rng = np.random.default_rng(5)
+    events: dict[Any, int] = {}
+    steps = 0
+    episode = 0
+    while steps < 3000:
+        out_f, out_r = fast.reset(seed=episode), ref.reset(seed=episode)
+        assert _same(out_f, out_r)
+        episode += 1
+        kind = episode % 4
+        while fast.agents:
+            actions = _proposal(rng, fast, kind)
+            out_f = fast.step({a: u.copy() for a, u in actions.items()})
+            out_r = ref.step({a: u.copy() for a, u in actions.items()})
+            assert _same(out_f, out_r), f"step {steps}: fast and general paths differ"
+            steps += 1
+            shield = out_f[4][fast.possible_agents[0]]["shield"]
+            key = (shield.get("event"), shield.get("shield_intervened"), shield["certified"])
+            events[key] = events.get(key, 0) + 1
+        assert ref.agents == []
+    if mode == "shield":
+        # every outcome of the loop was reached, so each path was compared
+        seen = {k[0] for k in events}
+        assert {None, "no_certified_option", "outside_domain"} <= seen, events
+        assert events.get((None, False, True), 0) > 100, events  # accepted as proposed
+        assert events.get((None, True, True), 0) + events.get((None, True, False), 0) > 50
+    else:
+        assert {k[2] for k in events} == {True, False}, events
