@@ -39,7 +39,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.system import POSITION, MultiAgentSystem
 
-__all__ = ["CheckResult", "OnlineChecker", "PairSets", "BACKENDS", "pair_sets_from_certificate"]
+__all__ = [
+    "BoxTester",
+    "CheckResult",
+    "OnlineChecker",
+    "PairSets",
+    "BACKENDS",
+    "pair_sets_from_certificate",
+]
 
 BACKENDS = ("exact", "highs")
 _AXES = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
@@ -158,6 +165,7 @@ class OnlineChecker:
         self._threshold_pt = np.ascontiguousarray(
             np.transpose(self._facet_threshold, (1, 0, 2)).reshape(n_pairs_, -1)
         )
+        self._dirs_shared = _shared_directions(self._dirs_pt)
         self._threshold_cache: dict[bytes, NDArray[np.float64]] = {}
         lo, hi, strict = _domain_test(system)
         # one strict test for both kinds: a non-strict bound moves out by one float
@@ -214,13 +222,9 @@ class OnlineChecker:
         pos = x[:, POSITION]
         center = pos.take(self._pj, axis=0)  # (P, 2)
         center -= pos.take(self._pi, axis=0)
-        dots = np.matmul(center[:, None, :], self._dirs_pt)[:, 0]  # (P, steps * K)
-        separated = dots < self._threshold_pt
-        if self.n_steps == 1:
-            missed = separated.any(-1)
-        else:
-            missed = separated.reshape(len(self._pi), self.n_steps, -1)[:, :steps]
-            missed = missed.any(-1).all(-1)
+        missed = _separated_one(
+            center, self._dirs_pt, self._dirs_shared, self._threshold_pt, self.n_steps, steps
+        )
         outside = not assume_in_domain and not bool(
             ((x > self._open_lo) & (x < self._open_hi)).all()
         )
@@ -266,12 +270,12 @@ class OnlineChecker:
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), c.shape[1:])
         return self._intersects_exact(c, steps, r)
 
-    def box_tester(self, radius: ArrayLike, *, steps: int = 1):
+    def box_tester(self, radius: ArrayLike, *, steps: int = 1) -> BoxTester:
         """A fast ``center (B, P, 2) -> (B, P) hits`` test for boxes of fixed half-widths.
 
         The same test as :meth:`intersects_box`, with the thresholds for ``radius`` computed once
         (the runtime shield calls it several times per step with the same radius). A single
-        ``center (P, 2)`` gives ``(P,)``.
+        ``center (P, 2)`` gives ``(P,)``; :meth:`BoxTester.clear` says whether no pair hits.
         """
         n_pairs = len(self.pairs)
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n_pairs, 2)).copy()
@@ -281,18 +285,7 @@ class OnlineChecker:
         dirs = np.ascontiguousarray(
             np.transpose(self._dirs[:steps], (1, 3, 0, 2)).reshape(n_pairs, 2, -1)
         )  # (P, 2, steps * K)
-
-        def hits(center: NDArray[np.float64]) -> NDArray[np.bool_]:
-            if center.ndim == 2:  # one state: (P, 1, 2) @ (P, 2, steps * K)
-                separated = np.matmul(center[:, None, :], dirs)[:, 0] < threshold
-                if steps == 1:
-                    return ~separated.any(-1)
-                return ~separated.reshape(n_pairs, steps, -1).any(-1).all(-1)
-            dots = np.matmul(center[:, :, None, :], dirs)[:, :, 0]  # (B, P, steps * K)
-            separated = (dots < threshold).reshape(center.shape[0], n_pairs, steps, -1)
-            return ~separated.any(-1).all(-1)
-
-        return hits
+        return BoxTester(dirs, threshold, steps)
 
     def _intersects_exact(
         self, center: NDArray, steps: int, radius: NDArray | None = None
@@ -369,6 +362,76 @@ class OnlineChecker:
         if not np.all(np.isfinite(arr)):
             raise ValueError("y: contains NaN or infinite values")
         return arr
+
+
+class BoxTester:
+    """Boxes of fixed half-widths against per-pair facet sets (see
+    :meth:`OnlineChecker.box_tester`): ``tester(center)`` gives the hits per pair.
+
+    :param dirs: ``(P, 2, steps * K)`` facet normals.
+    :param threshold: ``(P, steps * K)``: facet ``k`` separates when ``c_k . center < threshold``.
+    """
+
+    def __init__(self, dirs: NDArray[np.float64], threshold: NDArray[np.float64], steps: int):
+        self.dirs, self.threshold, self.steps = dirs, threshold, steps
+        self.shared = _shared_directions(dirs)
+        self.n_pairs = dirs.shape[0]
+
+    def __call__(self, center: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """``(B, P)`` hits for centres ``(B, P, 2)``, or ``(P,)`` for one ``(P, 2)``."""
+        if center.ndim == 2:
+            return ~self._separated(center)
+        dots = np.matmul(center[:, :, None, :], self.dirs)[:, :, 0]  # (B, P, steps * K)
+        separated = (dots < self.threshold).reshape(center.shape[0], self.n_pairs, self.steps, -1)
+        return ~separated.any(-1).all(-1)
+
+    def clear(self, center: NDArray[np.float64]) -> bool:
+        """``not self(center).any()`` for one ``center (P, 2)``: no pair's box meets its sets."""
+        return bool(np.logical_and.reduce(self._separated(center, per_pair=False), axis=None))
+
+    def _separated(self, center: NDArray[np.float64], per_pair: bool = True) -> NDArray[np.bool_]:
+        if per_pair:
+            return _separated_one(center, self.dirs, self.shared, self.threshold, self.steps,
+                                  self.steps)  # fmt: skip
+        # (P, steps): a facet separates the box at each step; the caller reduces over all
+        dots = center @ self.shared if self.shared is not None else (
+            np.matmul(center[:, None, :], self.dirs)[:, 0]
+        )  # fmt: skip
+        separated = (dots < self.threshold).reshape(self.n_pairs, self.steps, -1)
+        return np.logical_or.reduce(separated, axis=2)
+
+
+def _shared_directions(dirs: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``dirs[0]`` when every pair has the same facet directions ``(P, 2, C)`` (the usual
+    certificate: one direction set for all pairs), so one ``(P, 2) @ (2, C)`` product serves."""
+    if dirs.shape[0] and np.array_equal(dirs, np.broadcast_to(dirs[0], dirs.shape)):
+        return np.ascontiguousarray(dirs[0])
+    return None
+
+
+def _separated_one(
+    center: NDArray[np.float64],
+    dirs: NDArray[np.float64],
+    shared: NDArray[np.float64] | None,
+    threshold: NDArray[np.float64],
+    n_steps: int,
+    steps: int,
+) -> NDArray[np.bool_]:
+    """Per pair, whether each of the first ``steps`` steps has a separating facet for the box
+    around ``center (P, 2)``: facet ``k`` separates when ``c_k . center < threshold_k``.
+
+    :param dirs: ``(P, 2, n_steps * K)`` facet normals; ``shared`` the same for every pair.
+    :param threshold: ``(P, n_steps * K)``.
+    """
+    if shared is not None:
+        dots = center @ shared  # (P, n_steps * K)
+    else:
+        dots = np.matmul(center[:, None, :], dirs)[:, 0]
+    separated = dots < threshold
+    if n_steps == 1:
+        return np.logical_or.reduce(separated, axis=1)
+    per_step = separated.reshape(center.shape[0], n_steps, -1)[:, :steps]
+    return np.logical_and.reduce(np.logical_or.reduce(per_step, axis=2), axis=1)
 
 
 def pair_sets_from_certificate(certificate: Any) -> list[PairSets]:

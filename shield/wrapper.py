@@ -162,6 +162,8 @@ class ShieldWrapper(BaseParallelWrapper):
         ]
         self._agents = list(base.possible_agents)  # fixed for the env's lifetime
         self._u_low, self._u_high = system.u_low, system.u_high
+        self._domain_sign = np.array([-1.0, 1.0])[:, None, None]  # (2, 1, 1)
+        self._domain_bound = np.stack([-system.x_low, system.x_high])  # (2, N, 4)
         self._totals: dict[str, float] = {}
         self._certified: NDArray[np.bool_] | None = None  # per pair, for the current state
         self._outside = False
@@ -200,8 +202,9 @@ class ShieldWrapper(BaseParallelWrapper):
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
         if self.mode != "shield" or event is not None:  # else _shield's last prediction holds
-            self._next_in_domain = self._predicted_in_domain(self._measurement(), applied)
-        next_in_domain = not self._outside and bool(self._next_in_domain.all())
+            in_domain = self._predicted_in_domain(self._measurement(), applied)
+            self._next_in_domain = bool(in_domain.all())
+        next_in_domain = not self._outside and self._next_in_domain
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
         t = self._totals
@@ -259,8 +262,9 @@ class ShieldWrapper(BaseParallelWrapper):
             self._certified = result.certified[0]
             self._outside = bool(result.outside_domain[0].any())
         self._latency_us = 1e6 * (time.perf_counter() - start)
+        self._all_certified = bool(np.logical_and.reduce(self._certified))
         t = self._totals
-        t["certified_steps"] = t.get("certified_steps", 0) + int(self._certified.all())
+        t["certified_steps"] = t.get("certified_steps", 0) + self._all_certified
 
     def _backup_actions(self) -> NDArray[np.float64]:
         measured = self._base.core.measured[0]  # (M, N, 4): M = 1 shared, N independent
@@ -294,15 +298,27 @@ class ShieldWrapper(BaseParallelWrapper):
             axis=1,
         )
 
+    def _all_in_domain(self, nxt: NDArray) -> bool:
+        """:meth:`_predicted_in_domain` ``.all()`` in one comparison: ``nxt - r >= x_low`` is
+        ``-nxt + r <= -x_low`` exactly (IEEE negation is exact), so both bounds are one test of
+        ``[-nxt, nxt] + r`` against ``[-x_low, x_high]``."""
+        both = nxt * self._domain_sign
+        both += self._next_state_radius
+        return bool(np.logical_and.reduce(both <= self._domain_bound, axis=None))
+
+    def _pair_centers(self, nxt: NDArray) -> NDArray[np.float64]:
+        """``p_j - p_i`` of every pair, ``(P, 2)``."""
+        pos = nxt[:, POSITION]
+        center = pos.take(self._pj, axis=0)
+        center -= pos.take(self._pi, axis=0)
+        return center
+
     def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
         """Pairs whose predicted next relative-position box meets the collision set or RBPOA.
 
         :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
         """
-        pos = nxt[:, POSITION]
-        center = pos.take(self._pj, axis=0)
-        center -= pos.take(self._pi, axis=0)
-        return self._predict_hits(center)
+        return self._predict_hits(self._pair_centers(nxt))
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         """The applied actions, the switched agents and the event for the learner's ``proposed``.
@@ -323,13 +339,14 @@ class ShieldWrapper(BaseParallelWrapper):
             return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
         y = self._measurement()
         nxt = self._next_state(y, u, clipped=True)
-        unsafe = self._predicted_unsafe(nxt)
+        center = self._pair_centers(nxt)
         # a learner's action that would take its agent out of X is refused too: the
         # certificate (and the prediction at the next step) only hold inside X
-        in_domain = self._predicted_in_domain(y, u, nxt)
-        if not unsafe.any() and in_domain.all():
-            self._next_in_domain = in_domain
+        if self._predict_hits.clear(center) and self._all_in_domain(nxt):
+            self._next_in_domain = True
             return u, self._no_switch, None
+        unsafe = self._predict_hits(center)
+        in_domain = self._predicted_in_domain(y, u, nxt)
         return self._switch(y, u, unsafe, in_domain)
 
     def _switch(
@@ -349,7 +366,7 @@ class ShieldWrapper(BaseParallelWrapper):
             offending = unsafe & ~(both_backup & certified_now)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
-                self._next_in_domain = in_domain
+                self._next_in_domain = bool(in_domain.all())
                 return u, switched, None
             grown = switched | leaving
             grown[self._pi[offending]] = True
@@ -364,12 +381,11 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
-        certified = self._certified
-        if certified.all():
+        if self._all_certified:
             per_agent = [[] for _ in self._agent_pairs]
         else:
             pairs = self.checker.pairs
-            bad = (~certified).tolist()
+            bad = (~self._certified).tolist()
             per_agent = [[pairs[p] for p in mine if bad[p]] for mine in self._agent_pairs]
         outside, latency = self._outside, self._latency_us
         if self.mode != "shield" or proposed is None:

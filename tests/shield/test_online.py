@@ -211,3 +211,29 @@ def test_check_one_matches_check():
             certified, outside = chk.check_one(y[b], steps=steps)
             assert np.array_equal(certified, batch.certified[b])
             assert outside == bool(batch.outside_domain[b].any())
+
+
+def test_box_tester_single_state_and_clear_match_the_batched_test():
+    """One state (P, 2), the shared-directions product and ``clear`` give the batched answer."""
+    system = make_scenario("circle-swap", n_agents=5).system
+    rng = np.random.default_rng(13)
+    dirs = unit_directions(12)
+    shared = [
+        PairSets(p, (dirs, dirs), (Polygon.box(1.0).support(dirs), Polygon.box(2.0).support(dirs)),
+                 (False, False))
+        for p in system.pairs
+    ]  # fmt: skip
+    for chk in (checker_for(system, rng, steps=2), OnlineChecker(system, shared)):
+        radius = rng.uniform(0.0, 0.5, size=(len(system.pairs), 2))
+        center = rng.uniform(-4, 4, size=(400, len(system.pairs), 2))
+        center[::3] *= 3.0  # far apart: every pair clear
+        for steps in (1, 2):
+            tester = chk.box_tester(radius, steps=steps)
+            batched = tester(center)
+            assert np.array_equal(batched, chk.intersects_box(center, radius, steps=steps))
+            clear = 0
+            for b in range(len(center)):
+                assert np.array_equal(tester(center[b]), batched[b])
+                assert tester.clear(center[b]) == (not batched[b].any())
+                clear += tester.clear(center[b])
+            assert 0 < clear < len(center)

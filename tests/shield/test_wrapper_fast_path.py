@@ -53,7 +53,7 @@ class ReferenceShield(ShieldWrapper):
             in_domain = self._predicted_in_domain(y, u, nxt)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
-                self._next_in_domain = in_domain
+                self._next_in_domain = bool(in_domain.all())
                 return u, switched, None
             if backup is None:
                 backup = self._backup_actions()
