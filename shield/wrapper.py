@@ -202,8 +202,8 @@ class ShieldWrapper(BaseParallelWrapper):
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
         if self.mode != "shield" or event is not None:  # else _shield's last prediction holds
-            in_domain = self._predicted_in_domain(self._measurement(), applied)
-            self._next_in_domain = bool(in_domain.all())
+            nxt = self._next_state(self._measurement(), applied)
+            self._next_in_domain = self._all_in_domain(nxt)
         next_in_domain = not self._outside and self._next_in_domain
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
