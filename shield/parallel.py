@@ -61,7 +61,7 @@ from shield.certificate import (
     write_certificate,
 )
 from shield.network import ReLUNetwork
-from shield.rebar import MIP_ABS_GAP, MIP_REL_GAP, verify_pair
+from shield.rebar import METHODS, MIP_ABS_GAP, MIP_REL_GAP, verify_pair
 
 __all__ = [
     "BACKENDS",
@@ -95,6 +95,10 @@ _VERIFIER_SOURCES = (
     ("shield", "rebar.py"),
     ("shield", "bounds.py"),
     ("shield", "highs.py"),
+    ("shield", "search.py"),
+    ("shield", "cells.py"),
+    ("shield", "crown.py"),
+    ("shield", "rbpua.py"),
     ("shield", "network.py"),
     ("rebar_env", "system.py"),
     ("rebar_env", "geometry.py"),
@@ -119,6 +123,8 @@ class VerifyOptions:
     :param mip_rel_gap: HiGHS relative MIP gap.
     :param mip_abs_gap: HiGHS absolute MIP gap.
     :param obbt: tighten the neuron bounds by LPs before the MILPs.
+    :param method: ``"milp"`` (exact) or ``"cells"`` (:mod:`shield.cells`; ``time_limit`` is then
+        the seconds per step).
     """
 
     steps: int = 1
@@ -127,8 +133,11 @@ class VerifyOptions:
     mip_rel_gap: float = MIP_REL_GAP
     mip_abs_gap: float = MIP_ABS_GAP
     obbt: bool = True
+    method: str = "milp"
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method: expected one of {METHODS}, got {self.method!r}")
         if isinstance(self.steps, bool) or int(self.steps) != self.steps or self.steps < 1:
             raise ValueError(f"steps: need a whole number >= 1, got {self.steps!r}")
         object.__setattr__(self, "steps", int(self.steps))
@@ -154,12 +163,13 @@ class VerifyOptions:
             "mip_rel_gap": self.mip_rel_gap,
             "mip_abs_gap": self.mip_abs_gap,
             "obbt": self.obbt,
+            "method": self.method,
         }
 
     def extra_options(self) -> dict[str, Any]:
         """The options :func:`shield.certificate.build_certificate` records beyond its own."""
         return {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
-                "obbt": self.obbt}  # fmt: skip
+                "obbt": self.obbt, "method": self.method}  # fmt: skip
 
     def certificate(
         self,

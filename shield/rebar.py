@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
+from shield.cells import cell_offsets
 from shield.milp import (
     PairModel,
     check_pair_networks,
@@ -56,7 +57,11 @@ MIP_ABS_GAP = 1e-7
 STATUS_OPTIMAL = "optimal"
 STATUS_TIME_LIMIT = "time_limit"
 STATUS_INFEASIBLE = "infeasible"
-STATUSES = (STATUS_OPTIMAL, STATUS_TIME_LIMIT, STATUS_INFEASIBLE)
+STATUS_CELL_BOUND = "cell_bound"
+STATUSES = (STATUS_OPTIMAL, STATUS_TIME_LIMIT, STATUS_INFEASIBLE, STATUS_CELL_BOUND)
+METHODS = ("milp", "cells")
+CELLS_DEFAULT_SECONDS = 60.0
+"""Seconds per step of ``method="cells"`` when no ``time_limit`` is given."""
 
 
 class VerificationError(RuntimeError):
@@ -116,7 +121,8 @@ class StepResult:
     :param directions: ``(K, 2)`` directions ``c_k``.
     :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
     :param empty: the backprojection set is empty (every MILP infeasible).
-    :param status: per direction: ``"optimal"``, ``"time_limit"`` or ``"infeasible"``.
+    :param status: per direction: ``"optimal"``, ``"time_limit"``, ``"infeasible"`` or
+        ``"cell_bound"`` (``method="cells"``: a sound relaxation bound, not a MILP optimum).
     :param verified_safe: the RBPOA lies inside the collision set.
     :param binaries: binaries of the MILP (after OBBT); ``binaries_interval`` before OBBT.
     :param seconds: wall time per phase (``build``, ``obbt``, ``milp`` per direction;
@@ -125,6 +131,9 @@ class StepResult:
         ``s`` (shape ``(N, 4)``) and its measurement(s) that reach the target, i.e. a worst case
         for that facet (``y = clip(s + e, X)`` with ``e = y - s``); ``None`` if none was found.
         Not written to certificates.
+    :param members_min: ``method="cells"``: per direction, the smallest ``c_k . Δ`` of a true
+        member of the set found by sampling (the exact minimum lies between the offset and it;
+        ``None``: none found); ``None`` for the MILP, whose offsets are optima.
     """
 
     directions: NDArray[np.float64]
@@ -143,6 +152,7 @@ class StepResult:
         default_factory=list
     )
     seconds_wall_milp: float = 0.0
+    members_min: list[float | None] | None = None
 
     @property
     def polygon(self) -> Polygon | None:
@@ -168,6 +178,7 @@ class StepResult:
                 "seconds_milp": [float(t) for t in self.seconds_milp],
                 "nodes": [int(n) for n in self.nodes],
                 "seconds_wall_milp": float(self.seconds_wall_milp),
+                **({} if self.members_min is None else {"members_min": list(self.members_min)}),
             },
         }
 
@@ -321,6 +332,35 @@ def _solve_step(
     )
 
 
+def _solve_step_cells(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    *,
+    seconds: float,
+    progress: Callable[[int], Any] | None,
+) -> StepResult:
+    check_pair_networks(system, networks, i, j)
+    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds)
+    if progress is not None:
+        progress(len(D))
+    if res.empty:
+        return StepResult(D.copy(), [None] * len(D), True, [STATUS_INFEASIBLE] * len(D), True,
+                          seconds_milp=[res.seconds / len(D)] * len(D), nodes=[0] * len(D),
+                          seconds_wall_milp=res.seconds)  # fmt: skip
+    offsets: list[float | None] = [float(b - offset_margin(b)) for b in res.offsets]
+    members = [float(v) if np.isfinite(v) else None for v in res.members_min]
+    return StepResult(
+        directions=D.copy(), offsets=offsets, empty=False, status=[STATUS_CELL_BOUND] * len(D),
+        verified_safe=step_verified_safe(system.collision, D, offsets, False),
+        seconds_milp=[res.seconds / len(D)] * len(D), nodes=[res.pairs] * len(D),
+        witnesses=[None] * len(D), seconds_wall_milp=res.seconds, members_min=members,
+    )  # fmt: skip
+
+
 def verify_pair(
     system: MultiAgentSystem,
     networks: Sequence[ReLUNetwork],
@@ -338,6 +378,7 @@ def verify_pair(
     obbt_rounds: int = 1,
     relative_box: bool = True,
     workers: int = 1,
+    method: str = "milp",
     _released_noise_bug: bool = False,
 ) -> PairResult:
     """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
@@ -360,9 +401,18 @@ def verify_pair(
         target at all (:func:`shield.milp.full_region`) to the model and its bounds.
     :param workers: processes for the MILPs of one step (:func:`shield.search.solve_directions`);
         ``1`` solves them here. Offsets are dual bounds either way.
+    :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds) or ``"cells"``
+        (:func:`shield.cells.cell_offsets`: cells of each agent's own state and noise, sound but
+        looser, for policies that mostly look at their own agent, such as the vector-field ones;
+        ``time_limit`` is then the seconds per step, default ``CELLS_DEFAULT_SECONDS``, and the
+        MILP options are unused).
     :param _released_noise_bug: tests only: noise in ``[0, eps]`` (the released code's bug).
     """
     D = _check_inputs(system, networks, i, j, directions)
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if method == "cells" and _released_noise_bug:
+        raise ValueError("method: the released noise bug is only modelled by the MILP")
     if int(steps) != steps or steps < 1:
         raise ValueError(f"steps: need a whole number >= 1, got {steps!r}")
     t0 = time.perf_counter()
@@ -377,13 +427,20 @@ def verify_pair(
             if progress is not None:
                 progress(len(D))
             continue
-        res = _solve_step(
-            system, networks, i, j, D, target,
-            next_state_in_domain=next_state_in_domain, time_limit=time_limit,
-            mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, obbt_rounds=obbt_rounds,
-            relative_box=relative_box, workers=workers, progress=progress,
-            _released_noise_bug=_released_noise_bug,
-        )  # fmt: skip
+        if method == "cells":
+            if time_limit is not None and (not np.isfinite(time_limit) or time_limit <= 0):
+                raise ValueError(f"time_limit: must be positive seconds, got {time_limit!r}")
+            seconds = CELLS_DEFAULT_SECONDS if time_limit is None else float(time_limit)
+            res = _solve_step_cells(system, networks, i, j, D, target, seconds=seconds,
+                                    progress=progress)  # fmt: skip
+        else:
+            res = _solve_step(
+                system, networks, i, j, D, target,
+                next_state_in_domain=next_state_in_domain, time_limit=time_limit,
+                mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt,
+                obbt_rounds=obbt_rounds, relative_box=relative_box, workers=workers,
+                progress=progress, _released_noise_bug=_released_noise_bug,
+            )  # fmt: skip
         results.append(res)
         keep = [k for k, o in enumerate(res.offsets) if o is not None]
         # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)

@@ -62,7 +62,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--time-limit",
         type=float,
         default=None,
-        help="seconds per MILP (a stopped MILP still gives a sound, looser bound)",
+        help="seconds per MILP (a stopped MILP still gives a sound, looser bound); with "
+        "--method cells, seconds per step (default 60)",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("milp", "cells"),
+        default="milp",
+        help="milp: exact MILPs (default); cells: sound cell bounds over each agent's own "
+        "state and noise, fast and looser, for policies that mostly look at their own agent "
+        "(vector-field)",
     )
     parser.add_argument(
         "--pairs",
@@ -127,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         )
     pairs = parse_pairs(args.pairs, system.n_agents)
     options = VerifyOptions(steps=args.steps, next_state_in_domain=args.next_state_in_domain,
-                            time_limit=args.time_limit)  # fmt: skip
+                            time_limit=args.time_limit, method=args.method)  # fmt: skip
     nets = [load_network(p, input_dim=system.joint_state_dim) for p in args.policies]
     D = unit_directions(args.directions)
     cache = None if args.no_cache else PairCache(args.cache)

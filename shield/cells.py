@@ -1,0 +1,472 @@
+"""RBPOAs from cells of each agent's own state: a verifier for policies that mostly look at their
+own agent (``method="cells"`` of :func:`shield.rebar.verify_pair`).
+
+The MILP of :mod:`shield.milp` encodes both policies exactly over the joint state. For policies
+like the paper's vector-field ones, which put almost all their weight on their own agent's
+position, that exactness is costly (88 binaries for a ``vector-field-10`` pair, whose MILPs do not
+close within minutes) and buys little. This module bounds each agent on its own:
+
+* the own true state ``s_a`` of agent ``a`` is split into boxes (*cells*). For a cell, the policy's
+  input lies in the box of the cell grown by the noise radius (within the measurement domain) on
+  ``a``'s own components and in the whole measurement domain on every other component (the
+  partner's included: the correlation is given up, which only enlarges the set). Linear bound
+  propagation (:func:`shield.crown.linear_bounds`) bounds the raw control; clipped to U and pushed
+  through ``p'_a - p_a = ((A_a - I) s_a + B_a u_a + c_a)[:2]`` it bounds the cell's one-step
+  displacement ``w_a`` by a box ``W_a``;
+* a pair of cells ``(Q_i, Q_j)`` can reach the target ``H (p'_j - p'_i) <= d`` only if
+  ``Δ = p_j - p_i`` lies in the box ``Q_j - Q_i`` and in ``T - (W_j - W_i)`` (``T`` the target's
+  bounding box), and no row of ``H`` is violated over those boxes. Every pair that survives
+  contributes ``min c_k . Δ`` over its box; the smallest contribution over the surviving pairs is a
+  lower bound on the true ``min c_k . Δ``, the RBPOA's offset;
+* the search repeatedly splits the two cells of the pair that attains each direction's minimum
+  (along the dimension whose width matters most), which raises the minima, until the time budget
+  is spent or the deciding cells are tiny.
+
+Every step of this is a relaxation, so the offsets are sound at every moment of the search; the
+constraint ``next_state_in_domain`` is not used (dropping it only enlarges the set). The bounds
+are looser than the MILP's where a policy depends strongly on the other agent (the two-agent RVO
+policies), and the price of this method is that gap, never soundness.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rebar_env.geometry import Polygon
+from rebar_env.system import MultiAgentSystem
+from shield.crown import linear_bounds
+from shield.milp import measurement_domain, noise_radius
+from shield.network import ReLUNetwork
+from shield.rbpua import rbpua_samples
+
+__all__ = ["CellSearchResult", "cell_offsets"]
+
+_PAIR_CHUNK = 50_000
+_MIN_WIDTH = 1e-4
+
+
+@dataclass
+class CellSearchResult:
+    """What one cell search found.
+
+    :param offsets: ``(K,)`` sound lower bounds on ``min c_k . (p_j - p_i)`` over the states that
+        reach the target (``+inf`` everywhere when ``empty``).
+    :param members_min: ``(K,)`` the smallest ``c_k . Δ`` of a true member found (sampled and
+        stepped by the real policies; ``+inf``: none): the true minimum lies in
+        ``[offsets, members_min]``.
+    :param empty: no pair of cells can reach the target: the backprojection set is empty.
+    :param cells: number of live cells of agent ``i`` and of agent ``j`` at the end.
+    :param pairs: surviving cell pairs at the end.
+    :param rounds: refinement rounds.
+    :param seconds: wall time.
+    :param stopped_by: ``"gap"`` (every offset within ``gap`` of a member), ``"time_limit"``,
+        ``"min_width"`` (the deciding cells are tiny) or ``"rounds"``.
+    """
+
+    offsets: NDArray[np.float64]
+    members_min: NDArray[np.float64]
+    empty: bool
+    cells: tuple[int, int]
+    pairs: int
+    rounds: int
+    seconds: float
+    stopped_by: str
+
+
+def clipped_support_network(
+    net: ReLUNetwork, u_low: NDArray, u_high: NDArray, S: NDArray[np.float64]
+) -> ReLUNetwork:
+    """The network ``y -> S clip(net(y), u_low, u_high)`` (one more ReLU layer, exact).
+
+    ``clip(v, lo, hi) = lo + relu(v - lo) - relu(v - hi)``, so the raw output layer becomes a
+    hidden layer of ``2 m`` neurons and ``S`` is folded into the new output layer.
+    """
+    W, b = net.weights[-1], net.biases[-1]
+    m = W.shape[0]
+    hidden_W = np.vstack([W, W])
+    hidden_b = np.concatenate([b - u_low, b - u_high])
+    out_W = S @ np.hstack([np.eye(m), -np.eye(m)])
+    out_b = S @ u_low
+    return ReLUNetwork(net.weights[:-1] + (hidden_W, out_W), net.biases[:-1] + (hidden_b, out_b),
+                       source=f"{net.source} (clipped, {len(S)} directions)")  # fmt: skip
+
+
+class _Rows:
+    """A growable 2-D array (amortised appends)."""
+
+    def __init__(self, width: int, dtype=np.float64) -> None:
+        self.buf = np.zeros((64, width), dtype=dtype)
+        self.n = 0
+
+    def append(self, rows: NDArray) -> NDArray[np.int64]:
+        need = self.n + len(rows)
+        if need > len(self.buf):
+            grown = np.zeros((max(need, 2 * len(self.buf)), self.buf.shape[1]), self.buf.dtype)
+            grown[: self.n] = self.buf[: self.n]
+            self.buf = grown
+        self.buf[self.n : need] = rows
+        idx = np.arange(self.n, need)
+        self.n = need
+        return idx
+
+    @property
+    def view(self) -> NDArray:
+        return self.buf[: self.n]
+
+
+class _AgentCells:
+    """The cells of one agent and what they bound.
+
+    A cell is a box of the agent's own true state ``s_a`` and of its measurement error ``e_a``
+    (``y_a = clip(s_a + e_a)``, ``|e_a| <= r``, the float32-widened noise radius); splitting the
+    error as well as the state is what lets the policy bounds converge, since the noise alone
+    spans a box as wide as the collision set. Per cell: the box of the one-step displacement
+    ``w = p' - p`` and the range of ``c_k . w`` for every direction (linear bound propagation
+    through the clipped policy, :func:`clipped_support_network`).
+    """
+
+    def __init__(
+        self, system: MultiAgentSystem, net: ReLUNetwork, agent: int, D: NDArray[np.float64]
+    ) -> None:
+        nx = system.state_dim
+        self.system, self.net, self.agent, self.nx = system, net, agent, nx
+        self.y_lo, self.y_hi = measurement_domain(system)
+        self.own = slice(agent * nx, (agent + 1) * nx)
+        self.r = noise_radius(system)[self.own]
+        self.eps = system.eps[agent]
+        self.M = np.hstack([system.A[agent] - np.eye(nx), system.B[agent]])[:2]
+        self.c = system.c[agent][:2]
+        self.u_lo, self.u_hi = system.u_low[agent], system.u_high[agent]
+        # how much a unit of width along each cell dimension can move p'_a - p_a and Δ
+        lip = np.abs(net.weights[0])
+        for W in net.weights[1:]:
+            lip = np.abs(W) @ lip
+        sens_y = np.abs(system.B[agent][:2]).sum(axis=0) @ lip[:, self.own]
+        sens_s = np.abs(self.M[:, :nx]).sum(axis=0) + sens_y
+        sens_s[:2] += 1.0
+        self.sensitivity = np.concatenate([sens_s, sens_y])
+        # c_k . w = c_k . (M_s s) + (c_k B) clip(net(y)) + c_k . c
+        self.D = D
+        self.Ds = D @ self.M[:, :nx]
+        self.support_net = clipped_support_network(net, self.u_lo, self.u_hi, D @ self.M[:, nx:])
+        self._lo, self._hi = _Rows(2 * nx), _Rows(2 * nx)
+        self._w_lo, self._w_hi = _Rows(2), _Rows(2)
+        self._s_lo, self._s_hi = _Rows(len(D)), _Rows(len(D))
+        self._children = _Rows(2, np.int64)
+
+    lo = property(lambda self: self._lo.view, doc="``(M, 2 nx)``: lower corners ``[s, e]``.")
+    hi = property(lambda self: self._hi.view, doc="``(M, 2 nx)``: upper corners ``[s, e]``.")
+    w_lo = property(lambda self: self._w_lo.view, doc="``(M, 2)``: lower corner of ``w``.")
+    w_hi = property(lambda self: self._w_hi.view, doc="``(M, 2)``: upper corner of ``w``.")
+    s_lo = property(lambda self: self._s_lo.view, doc="``(M, K)``: min of ``c_k . w``.")
+    s_hi = property(lambda self: self._s_hi.view, doc="``(M, K)``: max of ``c_k . w``.")
+
+    def __len__(self) -> int:
+        return self._lo.n
+
+    def initial(self, width: float) -> NDArray[np.int64]:
+        """A grid of about ``width`` over the own positions (the rest of X whole, errors whole)."""
+        s_lo, s_hi = _grid(self.system.x_low[self.agent], self.system.x_high[self.agent], width)
+        e_lo = np.broadcast_to(-self.r, s_lo.shape)
+        e_hi = np.broadcast_to(self.r, s_hi.shape)
+        return self.add(np.hstack([s_lo, e_lo]), np.hstack([s_hi, e_hi]))
+
+    def add(self, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Append cells ``[lo[b], hi[b]]`` (``[s, e]`` corners); return their indices."""
+        nx = self.nx
+        n = lo.shape[0]
+        s_lo, s_hi = lo[:, :nx], hi[:, :nx]
+        y_lo = np.broadcast_to(self.y_lo, (n, len(self.y_lo))).copy()
+        y_hi = np.broadcast_to(self.y_hi, (n, len(self.y_hi))).copy()
+        # y = clip(s + e) to the measurement domain (monotone: the box maps to a box)
+        own_lo, own_hi = self.y_lo[self.own], self.y_hi[self.own]
+        y_lo[:, self.own] = np.clip(s_lo + lo[:, nx:], own_lo, own_hi)
+        y_hi[:, self.own] = np.clip(s_hi + hi[:, nx:], own_lo, own_hi)
+        y_lo[:, self.own] -= 1e-12 * (1 + np.abs(y_lo[:, self.own]))  # rounding of the sum
+        y_hi[:, self.own] += 1e-12 * (1 + np.abs(y_hi[:, self.own]))
+        v_lo, v_hi = linear_bounds(self.net, y_lo, y_hi)[-1]
+        u_lo = np.clip(v_lo, self.u_lo, self.u_hi)
+        u_hi = np.clip(v_hi, self.u_lo, self.u_hi)
+        box_lo, box_hi = np.hstack([s_lo, u_lo]), np.hstack([s_hi, u_hi])
+        Mp, Mn = np.maximum(self.M, 0.0), np.minimum(self.M, 0.0)
+        mag = np.maximum(np.abs(box_lo), np.abs(box_hi)) @ np.abs(self.M).T + np.abs(self.c)
+        self._w_lo.append(box_lo @ Mp.T + box_hi @ Mn.T + self.c - 1e-9 * (1 + mag))
+        self._w_hi.append(box_hi @ Mp.T + box_lo @ Mn.T + self.c + 1e-9 * (1 + mag))
+        su_lo, su_hi = linear_bounds(self.support_net, y_lo, y_hi)[-1]
+        Dp, Dn = np.maximum(self.Ds, 0.0), np.minimum(self.Ds, 0.0)
+        ds = self.D @ self.c
+        smag = np.maximum(np.abs(s_lo), np.abs(s_hi)) @ np.abs(self.Ds).T + np.abs(ds)
+        self._s_lo.append(s_lo @ Dp.T + s_hi @ Dn.T + ds - 1e-9 * (1 + smag) + su_lo)
+        self._s_hi.append(s_hi @ Dp.T + s_lo @ Dn.T + ds + 1e-9 * (1 + smag) + su_hi)
+        self._lo.append(lo)
+        self._hi.append(hi)
+        return self._children.append(np.full((n, 2), -1, dtype=np.int64))
+
+    def split(self, idx: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """The two halves of each cell ``idx`` (split along its most consequential dimension, once:
+        a cell split again returns the same children)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        children = self._children.view
+        todo = np.unique(idx[children[idx, 0] < 0])
+        if len(todo):
+            lo, hi = self.lo[todo], self.hi[todo]
+            dim = np.argmax((hi - lo) * self.sensitivity, axis=1)
+            rows = np.arange(len(todo))
+            mid = 0.5 * (lo[rows, dim] + hi[rows, dim])
+            left_hi, right_lo = hi.copy(), lo.copy()
+            left_hi[rows, dim] = mid
+            right_lo[rows, dim] = mid
+            kids = self.add(np.vstack([lo, right_lo]), np.vstack([left_hi, hi]))
+            children = self._children.view
+            children[todo, 0] = kids[: len(todo)]
+            children[todo, 1] = kids[len(todo) :]
+        children = self._children.view
+        return children[idx, 0], children[idx, 1]
+
+    def width(self, idx: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The largest weighted width of each cell."""
+        return np.max((self.hi[idx] - self.lo[idx]) * self.sensitivity, axis=1)
+
+    def sample(self, idx: NDArray[np.int64], rng: np.random.Generator) -> tuple[NDArray, NDArray]:
+        """One true state and one measurement error (within the env's ``eps``) per cell ``idx``;
+        half of the errors at a corner of their box."""
+        nx = self.nx
+        s = rng.uniform(self.lo[idx, :nx], self.hi[idx, :nx])
+        e_lo = np.clip(self.lo[idx, nx:], -self.eps, self.eps)
+        e_hi = np.clip(self.hi[idx, nx:], -self.eps, self.eps)
+        e = rng.uniform(e_lo, e_hi)
+        corner = rng.random(len(idx)) < 0.5
+        pick = rng.random((int(corner.sum()), nx)) < 0.5
+        e[corner] = np.where(pick, e_lo[corner], e_hi[corner])
+        return s, e
+
+
+def _grid(lo: NDArray, hi: NDArray, width: float) -> tuple[NDArray, NDArray]:
+    """Boxes of a grid over the position dimensions (the others whole) of about ``width``."""
+    n = np.maximum(1, np.ceil((hi[:2] - lo[:2]) / width).astype(int))
+    ex = np.linspace(lo[0], hi[0], n[0] + 1)
+    ey = np.linspace(lo[1], hi[1], n[1] + 1)
+    gx, gy = np.meshgrid(np.arange(n[0]), np.arange(n[1]), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()
+    c_lo = np.tile(lo, (len(gx), 1))
+    c_hi = np.tile(hi, (len(gx), 1))
+    c_lo[:, 0], c_hi[:, 0] = ex[gx], ex[gx + 1]
+    c_lo[:, 1], c_hi[:, 1] = ey[gy], ey[gy + 1]
+    c_hi[:, 0][gx == n[0] - 1] = hi[0]  # exact outer edges
+    c_hi[:, 1][gy == n[1] - 1] = hi[1]
+    return c_lo, c_hi
+
+
+class _PairNodes:
+    """The open nodes of the search: pairs of cells, with their bound per direction."""
+
+    def __init__(self, ci: _AgentCells, cj: _AgentCells, H, d, t_lo, t_hi, D) -> None:
+        self.ci, self.cj = ci, cj
+        self.H, self.d, self.t_lo, self.t_hi, self.D = H, d, t_lo, t_hi, D
+        self.pi = np.zeros(0, dtype=np.int64)
+        self.pj = np.zeros(0, dtype=np.int64)
+        self.lb = np.zeros((0, len(D)))
+        self.upper = np.full(len(D), np.inf)  # c_k . Δ of sampled members of the set
+        v = Polygon(H, d).vertices  # the target's support: min and max of c_k . Δ' over it
+        self.t_sup_lo = (v @ D.T).min(axis=0) - 1e-9 * (1 + np.abs(v) @ np.abs(D).T).max(axis=0)
+        self.t_sup_hi = (v @ D.T).max(axis=0) + 1e-9 * (1 + np.abs(v) @ np.abs(D).T).max(axis=0)
+
+    def _evaluate(self, pi: NDArray[np.int64], pj: NDArray[np.int64]):
+        ci, cj = self.ci, self.cj
+        rel_lo = cj.lo[pj, :2] - ci.hi[pi, :2]
+        rel_hi = cj.hi[pj, :2] - ci.lo[pi, :2]
+        dw_lo = cj.w_lo[pj] - ci.w_hi[pi]  # w_j - w_i
+        dw_hi = cj.w_hi[pj] - ci.w_lo[pi]
+        lo = np.maximum(rel_lo, self.t_lo - dw_hi)
+        hi = np.minimum(rel_hi, self.t_hi - dw_lo)
+        keep = np.all(lo <= hi, axis=1)
+        # no row of H may be violated: min H_r Δ + min H_r (w_j - w_i) <= d_r
+        Hp, Hn = np.maximum(self.H, 0.0), np.minimum(self.H, 0.0)
+        row_min = lo @ Hp.T + hi @ Hn.T + dw_lo @ Hp.T + dw_hi @ Hn.T
+        keep &= np.all(row_min <= self.d + 1e-9 * (1.0 + np.abs(self.d)), axis=1)
+        pi, pj, lo, hi = pi[keep], pj[keep], lo[keep], hi[keep]
+        D = self.D
+        lb = np.minimum(lo[:, None, :] * D[None], hi[:, None, :] * D[None]).sum(axis=2)
+        ub = np.maximum(lo[:, None, :] * D[None], hi[:, None, :] * D[None]).sum(axis=2)
+        eps = 1e-12 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)) @ np.abs(D).T)
+        lb, ub = lb - eps, ub + eps
+        # per direction: c.Δ' = c.Δ + c.w_j - c.w_i must meet [min_T c, max_T c]
+        dw_min = cj.s_lo[pj] - ci.s_hi[pi]
+        dw_max = cj.s_hi[pj] - ci.s_lo[pi]
+        tol = 1e-9 * (1.0 + np.abs(self.t_sup_lo) + np.abs(self.t_sup_hi))
+        keep = np.all((ub + dw_max >= self.t_sup_lo - tol) & (lb + dw_min <= self.t_sup_hi + tol),
+                      axis=1)  # fmt: skip
+        pi, pj = pi[keep], pj[keep]
+        lb = np.maximum(lb[keep], self.t_sup_lo - dw_max[keep])
+        # a node that cannot beat a member of the set in any direction cannot lower any offset
+        useful = np.any(lb <= self.upper, axis=1)
+        return pi[useful], pj[useful], lb[useful]
+
+    def add(self, pi: NDArray[np.int64], pj: NDArray[np.int64]) -> None:
+        """Evaluate candidate nodes (in chunks) and keep the ones that may matter."""
+        parts = [(self.pi, self.pj, self.lb)]
+        for s in range(0, len(pi), _PAIR_CHUNK):
+            parts.append(self._evaluate(pi[s : s + _PAIR_CHUNK], pj[s : s + _PAIR_CHUNK]))
+        self.pi = np.concatenate([p[0] for p in parts])
+        self.pj = np.concatenate([p[1] for p in parts])
+        self.lb = np.concatenate([p[2] for p in parts])
+
+    def split(self, nodes: NDArray[np.int64]) -> int:
+        """Replace ``nodes`` by their two children (halving the wider of the two cells); return
+        how many nodes were split (nodes whose cells are both tiny are kept as they are)."""
+        pi, pj = self.pi[nodes], self.pj[nodes]
+        wi, wj = self.ci.width(pi), self.cj.width(pj)
+        side_i = wi >= wj
+        ok = np.maximum(wi, wj) > _MIN_WIDTH
+        nodes, pi, pj, side_i = nodes[ok], pi[ok], pj[ok], side_i[ok]
+        if not len(nodes):
+            return 0
+        keep = np.ones(len(self.pi), dtype=bool)
+        keep[nodes] = False
+        self.pi, self.pj, self.lb = self.pi[keep], self.pj[keep], self.lb[keep]
+        li, ri = self.ci.split(pi[side_i])
+        lj, rj = self.cj.split(pj[~side_i])
+        new_i = np.concatenate([li, ri, pi[~side_i], pi[~side_i]])
+        new_j = np.concatenate([pj[side_i], pj[side_i], lj, rj])
+        self.add(new_i, new_j)
+        return len(nodes)
+
+
+def _attack(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    cells: list[_AgentCells],
+    pi: NDArray[np.int64],
+    pj: NDArray[np.int64],
+    target: Polygon,
+    n: int,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """Relative positions of true members of the set found inside the cell pairs ``(pi, pj)``.
+
+    States are drawn in the cells (other agents anywhere in X), the noise at a corner of its box
+    or uniformly inside, the real policies and dynamics take the step, and the states whose next
+    relative position lies in ``target`` are returned (``(m, 2)``).
+    """
+    nx = system.state_dim
+    k = np.repeat(np.arange(len(pi)), n)
+    s = rng.uniform(system.x_low, system.x_high, size=(len(k), system.n_agents, nx))
+    e = rng.uniform(-1.0, 1.0, size=s.shape) * system.eps
+    for slot, (a, c) in enumerate(((i, cells[0]), (j, cells[1]))):
+        s[:, a], e[:, a] = c.sample((pi if slot == 0 else pj)[k], rng)
+    y = system.clip_state(s + e).reshape(len(k), -1)
+    flat = s.reshape(len(k), -1)
+    nxt = []
+    for a in (i, j):
+        u = np.clip(networks[a](y), system.u_low[a], system.u_high[a])
+        nxt.append((flat[:, a * nx : (a + 1) * nx] @ system.A[a].T + u @ system.B[a].T
+                    + system.c[a])[:, :2])  # fmt: skip
+    hit = target.contains(nxt[1] - nxt[0])
+    return (s[hit, j, :2] - s[hit, i, :2]).reshape(-1, 2)
+
+
+def cell_offsets(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    directions: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    *,
+    time_limit: float = 60.0,
+    max_rounds: int | None = None,
+    initial_width: float | None = None,
+    samples: int = 500_000,
+    seed: int = 0,
+    level_fraction: float = 0.05,
+    max_split: int = 20_000,
+    attack: int = 2_000,
+    attack_every: int = 5,
+    gap: float = 1e-3,
+) -> CellSearchResult:
+    """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
+
+    :param system: the system.
+    :param networks: one policy per agent (agent order).
+    :param i: first agent.
+    :param j: second agent; ``Δ = p_j - p_i``.
+    :param directions: ``(K, 2)`` directions ``c_k``.
+    :param target: ``(H, d)``: the target ``H Δ' <= d`` (a bounded polygon).
+    :param time_limit: seconds for the refinement (the result is sound whenever it stops).
+    :param max_rounds: stop after this many refinement rounds (``None``: no limit).
+    :param initial_width: side of the first grid over the positions (default: half the width of
+        the target's bounding box).
+    :param samples: states sampled and stepped by the real policies (:func:`shield.rbpua.
+        rbpua_samples`, seeded by ``seed``); the ones that reach the target are members of the set,
+        and a cell pair that cannot beat them in any direction is dropped (it cannot lower any
+        offset below a true member's value). ``0``: keep every pair.
+    :param seed: seed of the samples.
+    :param level_fraction: each round splits the nodes whose bound is within this fraction of
+        the gap (to the best sampled member) above some direction's minimum.
+    :param max_split: at most this many nodes split per round (the lowest ones).
+    :param attack: every ``attack_every`` rounds, states sampled in each direction's lowest node
+        (this many per node) look for members of the set below the best one known; ``0``: none.
+    :param attack_every: see ``attack``.
+    :param gap: stop when every offset is within ``gap`` of the best member known.
+    """
+    t0 = time.perf_counter()
+    D = np.asarray(directions, dtype=np.float64)
+    H, d = np.asarray(target[0], dtype=np.float64), np.asarray(target[1], dtype=np.float64)
+    v = Polygon(H, d).vertices
+    span = v.max(axis=0) - v.min(axis=0)
+    t_lo = v.min(axis=0) - 1e-9 * (1 + np.abs(v.min(axis=0)))
+    t_hi = v.max(axis=0) + 1e-9 * (1 + np.abs(v.max(axis=0)))
+    width = float(initial_width) if initial_width else max(1e-3, 0.5 * float(span.min()))
+    cells = [_AgentCells(system, networks[a], a, D) for a in (i, j)]
+    idx = [c.initial(width) for c in cells]
+    pairs = _PairNodes(cells[0], cells[1], H, d, t_lo, t_hi, D)
+    rng = np.random.default_rng(seed)
+    target_poly = Polygon(H, d)
+    if samples:
+        members = rbpua_samples(system, networks, i, j, int(samples), rng, target=target_poly)
+        if len(members):
+            pairs.upper = (members @ D.T).min(axis=0)
+    pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
+    rounds, stopped_by = 0, "rounds"
+    while len(pairs.pi):
+        if time.perf_counter() - t0 > time_limit:
+            stopped_by = "time_limit"
+            break
+        if max_rounds is not None and rounds >= max_rounds:
+            break
+        # split every node close to some direction's current minimum (those decide the offsets)
+        low = pairs.lb.min(axis=0)
+        level = low + level_fraction * np.maximum(0.0, np.where(
+            np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
+        chosen = np.nonzero(np.any(pairs.lb <= level, axis=1))[0]
+        if len(chosen) > max_split:
+            chosen = np.unique(np.concatenate([
+                np.argmin(pairs.lb, axis=0),
+                chosen[np.argsort(np.min(pairs.lb[chosen] - level, axis=1))[:max_split]],
+            ]))  # fmt: skip
+        if not pairs.split(chosen):
+            stopped_by = "min_width"
+            break
+        rounds += 1
+        if attack and rounds % attack_every == 0:
+            best = np.unique(np.argmin(pairs.lb, axis=0))
+            found = _attack(system, networks, i, j, cells, pairs.pi[best], pairs.pj[best],
+                            target_poly, attack, rng)  # fmt: skip
+            if len(found):
+                pairs.upper = np.minimum(pairs.upper, (found @ D.T).min(axis=0))
+            if np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
+                stopped_by = "gap"
+                break
+    empty = len(pairs.pi) == 0
+    offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
+    return CellSearchResult(
+        offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), len(pairs.pi),
+        rounds, time.perf_counter() - t0, stopped_by,
+    )  # fmt: skip

@@ -1,0 +1,129 @@
+"""The cell verifier (``method="cells"``) and the linear bound propagation under it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rebar_env.geometry import unit_directions
+from rebar_env.scenarios import make_scenario
+from shield.bounds import interval_bounds
+from shield.cells import cell_offsets, clipped_support_network
+from shield.crown import linear_bounds
+from shield.network import ReLUNetwork, load_network
+from shield.rbpua import rbpua_samples
+from shield.rebar import STATUS_CELL_BOUND, verify_pair
+
+from .conftest import REFERENCE, reference_case
+
+VF_POLICIES = REFERENCE / "rebar-policies" / "potential_field_10_agent_20"
+
+
+def _random_net(rng, sizes):
+    ws = [rng.normal(size=(b, a)) / np.sqrt(a) for a, b in zip(sizes[:-1], sizes[1:], strict=False)]
+    bs = [rng.normal(size=b) * 0.3 for b in sizes[1:]]
+    return ReLUNetwork(tuple(ws), tuple(bs))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_linear_bounds_contain_every_sampled_output(seed):
+    rng = np.random.default_rng(seed)
+    net = _random_net(rng, [6, 12, 9, 3])
+    centre = rng.uniform(-2, 2, size=(20, 6))
+    half = rng.uniform(0.0, 1.5, size=(20, 6))
+    lo, hi = centre - half, centre + half
+    bounds = linear_bounds(net, lo, hi)
+    assert [b[0].shape for b in bounds] == [(20, 12), (20, 9), (20, 3)]
+    x = rng.uniform(lo[:, None, :], hi[:, None, :], size=(20, 2000, 6))
+    corners = np.where(rng.random((20, 64, 6)) < 0.5, lo[:, None, :], hi[:, None, :])
+    x = np.concatenate([x, corners], axis=1)
+    out = net(x)
+    v_lo, v_hi = bounds[-1]
+    assert np.all(out >= v_lo[:, None, :]) and np.all(out <= v_hi[:, None, :])
+    # and the propagation is not vacuous: never looser than interval arithmetic by much
+    ibp = [interval_bounds(net.weights, net.biases, a, b)[-1] for a, b in zip(lo, hi, strict=False)]
+    ibp_width = np.array([b - a for a, b in ibp])
+    assert np.mean(v_hi - v_lo) <= np.mean(ibp_width) + 1e-9
+
+
+def test_linear_bounds_reject_bad_boxes():
+    net = _random_net(np.random.default_rng(0), [3, 4, 2])
+    with pytest.raises(ValueError, match="shape"):
+        linear_bounds(net, np.zeros((2, 4)), np.ones((2, 4)))
+    with pytest.raises(ValueError, match="lo > hi"):
+        linear_bounds(net, np.ones((1, 3)), np.zeros((1, 3)))
+
+
+def test_clipped_support_network_is_exact():
+    rng = np.random.default_rng(3)
+    net = _random_net(rng, [4, 8, 2])
+    S = rng.normal(size=(5, 2))
+    lo, hi = np.array([-0.7, -1.0]), np.array([0.4, 1.0])
+    aug = clipped_support_network(net, lo, hi, S)
+    y = rng.normal(size=(1000, 4)) * 3
+    np.testing.assert_allclose(aug(y), np.clip(net(y), lo, hi) @ S.T, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["single_integrator_epoch19", "double_integrator_epoch15"])
+def test_cell_offsets_never_exceed_the_exact_reference(reference, case):
+    """The cell bound is a relaxation: every offset lies below the exact MILP minimum."""
+    system, nets, D, ref_min = reference_case(reference, case)
+    res = cell_offsets(system, nets, 0, 1, D, (system.collision.H, system.collision.d),
+                       time_limit=3.0, samples=100_000)  # fmt: skip
+    assert not res.empty and res.rounds > 0
+    assert np.all(res.offsets <= ref_min + 1e-6), np.max(res.offsets - ref_min)
+    # sampled members of the set lie above the exact minimum too (they are true members)
+    finite = np.isfinite(res.members_min)
+    assert finite.any() and np.all(res.members_min[finite] >= ref_min[finite] - 1e-6)
+
+
+@pytest.fixture(scope="module")
+def vf_pair():
+    if not VF_POLICIES.is_dir():
+        pytest.skip(f"shared policies not found at {VF_POLICIES}")
+    system = make_scenario("vector-field-10").system
+    nets = [load_network(VF_POLICIES / f"avoid_agent_{k}.npz") for k in range(1, 11)]
+    return system, nets
+
+
+def test_vector_field_cells_contain_every_sampled_member(vf_pair):
+    """Falsification: states sampled in X, measured with noise, stepped by the real policies;
+    every one that reaches the collision set lies inside the cell RBPOA."""
+    system, nets = vf_pair
+    D = unit_directions(24)
+    res = verify_pair(system, nets, 0, 1, D, method="cells", time_limit=6.0)
+    step = res.steps[0]
+    assert step.status == [STATUS_CELL_BOUND] * len(D) and not step.empty
+    off = np.array(step.offsets)
+    assert np.all(off >= -3.0 * np.abs(D).sum(axis=1) - 1e-5)  # within the trivial box
+    pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(11))
+    assert len(pts) > 1_000
+    assert np.all(pts @ D.T >= off - 1e-9)
+    members = np.array([np.inf if m is None else m for m in step.members_min])
+    assert np.all(members >= off)
+    # better than the trivial relative-displacement box in most directions (the MILP's result)
+    trivial = -np.max(np.abs(D) @ np.array([3.0, 3.0])[:, None], axis=1)
+    assert np.mean(off > trivial + 0.05) > 0.5
+
+
+def test_cells_two_steps_nest(vf_pair):
+    system, nets = vf_pair
+    D = unit_directions(12)
+    res = verify_pair(system, nets, 2, 5, D, steps=2, method="cells", time_limit=2.0)
+    one, two = (st.polygon for st in res.steps)
+    assert one is not None and two is not None
+    # the second step bounds the states whose next relative position lies in the first RBPOA
+    pts = rbpua_samples(system, nets, 2, 5, 200_000, np.random.default_rng(5), target=one)
+    assert len(pts) > 100
+    assert np.all(two.contains(pts, tol=1e-9))
+
+
+def test_method_is_checked(vf_pair):
+    system, nets = vf_pair
+    D = unit_directions(8)
+    with pytest.raises(ValueError, match="method"):
+        verify_pair(system, nets, 0, 1, D, method="lp")
+    with pytest.raises(ValueError, match="released noise bug"):
+        verify_pair(system, nets, 0, 1, D, method="cells", _released_noise_bug=True)
+    with pytest.raises(ValueError, match="time_limit"):
+        verify_pair(system, nets, 0, 1, D, method="cells", time_limit=-1.0)
