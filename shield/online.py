@@ -122,6 +122,7 @@ class OnlineChecker:
         self.n_steps = steps.pop()
         self._pi = np.array([p[0] for p in self.pairs])
         self._pj = np.array([p[1] for p in self.pairs])
+        self._pair_diff = _pair_difference(self._pi, self._pj, system.n_agents)
         self._pair_sets = list(pair_sets)
         k_max = max(len(d) for p in pair_sets for d in p.directions)
         n_pairs = len(pair_sets)
@@ -219,9 +220,7 @@ class OnlineChecker:
 
         :return: ``(certified (P,), outside_domain)``.
         """
-        pos = x[:, POSITION]
-        center = pos.take(self._pj, axis=0)  # (P, 2)
-        center -= pos.take(self._pi, axis=0)
+        center = self._pair_diff @ x[:, POSITION]  # (P, 2): p_j - p_i, exactly
         missed = _separated_one(
             center, self._dirs_pt, self._dirs_shared, self._threshold_pt, self.n_steps, steps
         )
@@ -376,6 +375,18 @@ class BoxTester:
         self.dirs, self.threshold, self.steps = dirs, threshold, steps
         self.shared = _shared_directions(dirs)
         self.n_pairs = dirs.shape[0]
+        # For one centre with shared directions: drop the facets whose threshold is -inf for
+        # every pair (the padding of a step with fewer facets; ``dot < -inf`` never holds, so
+        # they never separate) and reduce each step's facets by one ``reduceat``.
+        per_step = threshold.reshape(self.n_pairs, steps, -1)
+        keep = (per_step != -np.inf).any(axis=0)
+        keep[:, 0] = True  # every step keeps a facet, so no reduceat segment is empty
+        columns = np.flatnonzero(keep.reshape(-1))
+        self._starts = np.concatenate([[0], np.cumsum(keep.sum(axis=1))[:-1]]).astype(np.intp)
+        self._shared_kept = (
+            None if self.shared is None else np.ascontiguousarray(self.shared[:, columns])
+        )
+        self._threshold_kept = np.ascontiguousarray(threshold[:, columns])
 
     def __call__(self, center: NDArray[np.float64]) -> NDArray[np.bool_]:
         """``(B, P)`` hits for centres ``(B, P, 2)``, or ``(P,)`` for one ``(P, 2)``."""
@@ -390,15 +401,28 @@ class BoxTester:
         return bool(np.logical_and.reduce(self._separated(center, per_pair=False), axis=None))
 
     def _separated(self, center: NDArray[np.float64], per_pair: bool = True) -> NDArray[np.bool_]:
+        if self._shared_kept is not None:
+            separated = center @ self._shared_kept < self._threshold_kept
+            per_step = np.logical_or.reduceat(separated, self._starts, axis=1)  # (P, steps)
+            return np.logical_and.reduce(per_step, axis=1) if per_pair else per_step
         if per_pair:
             return _separated_one(center, self.dirs, self.shared, self.threshold, self.steps,
                                   self.steps)  # fmt: skip
         # (P, steps): a facet separates the box at each step; the caller reduces over all
-        dots = center @ self.shared if self.shared is not None else (
-            np.matmul(center[:, None, :], self.dirs)[:, 0]
-        )  # fmt: skip
+        dots = np.matmul(center[:, None, :], self.dirs)[:, 0]
         separated = (dots < self.threshold).reshape(self.n_pairs, self.steps, -1)
         return np.logical_or.reduce(separated, axis=2)
+
+
+def _pair_difference(pi: NDArray, pj: NDArray, n_agents: int) -> NDArray[np.float64]:
+    """The ``(P, N)`` matrix with ``+1`` at ``(p, j)`` and ``-1`` at ``(p, i)``: ``D @ pos`` is
+    ``pos[j] - pos[i]`` for every pair in one product, bit for bit for finite positions (each
+    sum has one rounding, ``pos[j] + (-pos[i])``; the other terms are exact zeros)."""
+    diff = np.zeros((len(pi), n_agents))
+    rows = np.arange(len(pi))
+    diff[rows, pj] = 1.0
+    diff[rows, pi] = -1.0
+    return diff
 
 
 def _shared_directions(dirs: NDArray[np.float64]) -> NDArray[np.float64] | None:

@@ -51,7 +51,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import Certificate, check_policies, load_certificate
 from shield.network import NetworkStack, ReLUNetwork, load_network
-from shield.online import OnlineChecker, PairSets, pair_sets_from_certificate
+from shield.online import OnlineChecker, PairSets, _pair_difference, pair_sets_from_certificate
 
 __all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
 
@@ -142,6 +142,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self._system = system
         self._pi = np.array([p[0] for p in self.checker.pairs])
         self._pj = np.array([p[1] for p in self.checker.pairs])
+        self._pair_diff = _pair_difference(self._pi, self._pj, system.n_agents)
         a_pos = np.abs(system.A[:, POSITION, :])  # (N, 2, 4)
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self._next_radius = growth[self._pi] + growth[self._pj]
@@ -307,11 +308,9 @@ class ShieldWrapper(BaseParallelWrapper):
         return bool(np.logical_and.reduce(both <= self._domain_bound, axis=None))
 
     def _pair_centers(self, nxt: NDArray) -> NDArray[np.float64]:
-        """``p_j - p_i`` of every pair, ``(P, 2)``."""
-        pos = nxt[:, POSITION]
-        center = pos.take(self._pj, axis=0)
-        center -= pos.take(self._pi, axis=0)
-        return center
+        """``p_j - p_i`` of every pair, ``(P, 2)``, by one product (exact: see
+        :func:`shield.online._pair_difference`)."""
+        return self._pair_diff @ nxt[:, POSITION]
 
     def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
         """Pairs whose predicted next relative-position box meets the collision set or RBPOA.

@@ -237,3 +237,43 @@ def test_box_tester_single_state_and_clear_match_the_batched_test():
                 assert tester.clear(center[b]) == (not batched[b].any())
                 clear += tester.clear(center[b])
             assert 0 < clear < len(center)
+
+
+def test_box_tester_with_padded_and_empty_steps_matches_the_batched_test():
+    """Shared directions with fewer facets in one step (its padding is dropped from the
+    single-state product) and an empty step: one state and ``clear`` give the batched answer."""
+    system = make_scenario("circle-swap", n_agents=5).system
+    rng = np.random.default_rng(14)
+    few, many = unit_directions(4), unit_directions(20)
+    for empty in ((False, False), (False, True), (True, False)):
+        sets = [
+            PairSets(p, (few, many),
+                     (Polygon.box(0.5).support(few), Polygon.box(1.5).support(many)), empty)
+            for p in system.pairs
+        ]  # fmt: skip
+        chk = OnlineChecker(system, sets)
+        radius = rng.uniform(0.0, 0.5, size=(len(system.pairs), 2))
+        center = rng.uniform(-4, 4, size=(300, len(system.pairs), 2))
+        center[::3] *= 3.0
+        for steps in (1, 2):
+            tester = chk.box_tester(radius, steps=steps)
+            assert tester.shared is not None
+            batched = tester(center)
+            assert np.array_equal(batched, chk.intersects_box(center, radius, steps=steps))
+            for b in range(len(center)):
+                assert np.array_equal(tester(center[b]), batched[b])
+                assert tester.clear(center[b]) == (not batched[b].any())
+
+
+def test_pair_difference_product_is_exact():
+    """``D @ pos`` is ``pos[j] - pos[i]`` bit for bit (the check's and the shield's centres)."""
+    from shield.online import _pair_difference
+
+    system = make_scenario("circle-swap", n_agents=7).system
+    pi = np.array([i for i, _ in system.pairs])
+    pj = np.array([j for _, j in system.pairs])
+    diff = _pair_difference(pi, pj, system.n_agents)
+    rng = np.random.default_rng(15)
+    for scale in (1e-300, 1e-8, 1.0, 1e8, 1e300):
+        pos = scale * rng.normal(size=(system.n_agents, 2))
+        assert np.array_equal(diff @ pos, pos[pj] - pos[pi])
