@@ -1,7 +1,7 @@
 """Seconds per pair of the verifier on the reference cases, beside the paper's Gurobi seconds.
 
     .venv/bin/python benchmarks/bench_verify.py [--json PATH] [--repeats R] [--workers W]
-        [--cases si,di,vf] [--directions N]
+        [--cases si,di,vf] [--directions N] [--method milp|cells] [--time-limit S]
 
 Cases: ``si``/``di`` are the reference pairs of ``shared/reference/rbpoa-reference.json`` (their
 own 40 directions, one step, ``next_state_in_domain`` on as in the reference setup); ``vf`` is the
@@ -12,6 +12,11 @@ ratio, the largest ``|offset - reference|`` and ``offset - reference`` (referenc
 binaries (interval -> after OBBT), and the profile of the median run (OBBT, MILP wall time, sum
 of per-direction MILP seconds, nodes). The machine load (``os.getloadavg``) is printed and saved
 before and after: figures taken on a loaded machine are not comparable.
+
+``--method cells`` runs the cell verifier instead (:mod:`shield.cells`, ``--time-limit`` seconds
+per step, default 60) and also prints the RBPOA's area, the trivial relative-displacement box's
+area and the gap between each offset and the best true member of the set the search found
+(the exact minimum lies in between).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.network import load_network  # noqa: E402
+from shield.rbpua import one_step_reach  # noqa: E402
 from shield.rebar import verify_pair  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "reference"
@@ -76,7 +82,8 @@ def _run_case(name: str, args, ref: dict) -> dict:
         gurobi, nsid = c["gurobi_seconds_on_2_core_machine"], True
     runs = []
     for _ in range(args.repeats):
-        res = verify_pair(system, nets, 0, 1, D, next_state_in_domain=nsid, workers=args.workers)
+        res = verify_pair(system, nets, 0, 1, D, next_state_in_domain=nsid, workers=args.workers,
+                          method=args.method, time_limit=args.time_limit)  # fmt: skip
         runs.append(res)
         print(f"  {name}: {res.seconds:.2f} s", flush=True)
     secs = [r.seconds for r in runs]
@@ -86,6 +93,18 @@ def _run_case(name: str, args, ref: dict) -> dict:
     row["seconds_all"] = [round(s, 3) for s in secs]
     row["gurobi_seconds_on_2_core_machine"] = gurobi
     row["ratio_to_gurobi"] = round(row["seconds"] / gurobi, 4)
+    row["method"] = args.method
+    st = med.steps[0]
+    if st.members_min is not None and not st.empty:
+        off = np.array(st.offsets, float)
+        members = np.array([np.inf if m is None else m for m in st.members_min])
+        gap = members - off
+        row["area"] = round(st.polygon.area, 3)
+        reach = one_step_reach(system, 0) + one_step_reach(system, 1)
+        v = system.collision.vertices
+        row["trivial_area"] = round(float(np.prod(v.max(0) - v.min(0) + 2 * reach)), 3)
+        row["gap_to_members_median"] = round(float(np.median(gap)), 4)
+        row["gap_to_members_max"] = round(float(np.max(gap)), 4)
     if ref_min is not None:
         off = np.array([np.nan if o is None else o for o in med.steps[0].offsets], float)
         err = off - ref_min
@@ -101,6 +120,13 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2, help="processes for one pair's MILPs")
     p.add_argument("--cases", default="si,di", help="comma list of si, di, vf")
     p.add_argument("--directions", type=int, default=40, help="directions for vf")
+    p.add_argument("--method", choices=("milp", "cells"), default="milp", help="the verifier")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        help="seconds per MILP (milp) or per step (cells, default 60)",
+    )
     args = p.parse_args(argv)
     ref_file = SHARED / "rbpoa-reference.json"
     if not ref_file.is_file():
@@ -126,6 +152,10 @@ def main(argv=None) -> int:
         print(f"{name:<6} {r['seconds']:8.2f} {r['gurobi_seconds_on_2_core_machine']:9.1f} "
               f"{r['ratio_to_gurobi']:7.3f} {r['binaries_interval']:>4}->{r['binaries']:<4} "
               f"{'-' if err is None else f'{err:.1e}':>9}")  # fmt: skip
+        if "area" in r:
+            print(f"       cells: area {r['area']} (trivial box {r['trivial_area']}), gap to the "
+                  f"best member found: median {r['gap_to_members_median']}, "
+                  f"max {r['gap_to_members_max']}")  # fmt: skip
     if args.json:
         out = {
             "machine": platform.processor() or platform.machine(),

@@ -42,7 +42,7 @@ from rebar_env.system import MultiAgentSystem
 from shield.crown import linear_bounds
 from shield.milp import measurement_domain, noise_radius
 from shield.network import ReLUNetwork
-from shield.rbpua import rbpua_samples
+from shield.rbpua import sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
 
@@ -189,7 +189,15 @@ class _AgentCells:
         y_hi[:, self.own] = np.clip(s_hi + hi[:, nx:], own_lo, own_hi)
         y_lo[:, self.own] -= 1e-12 * (1 + np.abs(y_lo[:, self.own]))  # rounding of the sum
         y_hi[:, self.own] += 1e-12 * (1 + np.abs(y_hi[:, self.own]))
-        v_lo, v_hi = linear_bounds(self.net, y_lo, y_hi)[-1]
+        # one propagation through the clipped support network gives both: its clip layer's
+        # pre-activations are the raw control minus u_low (and minus u_high)
+        layers = linear_bounds(self.support_net, y_lo, y_hi)
+        m = len(self.u_lo)
+        v_lo = layers[-2][0][:, :m] + self.u_lo
+        v_hi = layers[-2][1][:, :m] + self.u_lo
+        v_lo = v_lo - 1e-12 * (1 + np.abs(v_lo))  # the rounding of adding u_low back
+        v_hi = v_hi + 1e-12 * (1 + np.abs(v_hi))
+        su_lo, su_hi = layers[-1]
         u_lo = np.clip(v_lo, self.u_lo, self.u_hi)
         u_hi = np.clip(v_hi, self.u_lo, self.u_hi)
         box_lo, box_hi = np.hstack([s_lo, u_lo]), np.hstack([s_hi, u_hi])
@@ -197,7 +205,6 @@ class _AgentCells:
         mag = np.maximum(np.abs(box_lo), np.abs(box_hi)) @ np.abs(self.M).T + np.abs(self.c)
         self._w_lo.append(box_lo @ Mp.T + box_hi @ Mn.T + self.c - 1e-9 * (1 + mag))
         self._w_hi.append(box_hi @ Mp.T + box_lo @ Mn.T + self.c + 1e-9 * (1 + mag))
-        su_lo, su_hi = linear_bounds(self.support_net, y_lo, y_hi)[-1]
         Dp, Dn = np.maximum(self.Ds, 0.0), np.minimum(self.Ds, 0.0)
         ds = self.D @ self.c
         smag = np.maximum(np.abs(s_lo), np.abs(s_hi)) @ np.abs(self.Ds).T + np.abs(ds)
@@ -222,6 +229,12 @@ class _AgentCells:
             left_hi[rows, dim] = mid
             right_lo[rows, dim] = mid
             kids = self.add(np.vstack([lo, right_lo]), np.vstack([left_hi, hi]))
+            # a child lies inside its parent, so the parent's bounds hold for it too (the linear
+            # relaxation is not monotone in the box: keep the tighter of the two)
+            parent = np.concatenate([todo, todo])
+            for rows, pick in ((self._w_lo, np.maximum), (self._s_lo, np.maximum),
+                               (self._w_hi, np.minimum), (self._s_hi, np.minimum)):  # fmt: skip
+                rows.view[kids] = pick(rows.view[kids], rows.view[parent])
             children = self._children.view
             children[todo, 0] = kids[: len(todo)]
             children[todo, 1] = kids[len(todo) :]
@@ -268,15 +281,17 @@ class _PairNodes:
     def __init__(self, ci: _AgentCells, cj: _AgentCells, H, d, t_lo, t_hi, D) -> None:
         self.ci, self.cj = ci, cj
         self.H, self.d, self.t_lo, self.t_hi, self.D = H, d, t_lo, t_hi, D
-        self.pi = np.zeros(0, dtype=np.int64)
-        self.pj = np.zeros(0, dtype=np.int64)
-        self.lb = np.zeros((0, len(D)))
+        # rows of closed (split or dropped) nodes stay in the buffers with lb = +inf until the
+        # next compaction, so every query over lb ignores them without a mask
+        self._cells = _Rows(2, np.int64)
+        self._lb = _Rows(len(D))
+        self.n_alive = 0
         self.upper = np.full(len(D), np.inf)  # c_k . Δ of sampled members of the set
         v = Polygon(H, d).vertices  # the target's support: min and max of c_k . Δ' over it
         self.t_sup_lo = (v @ D.T).min(axis=0) - 1e-9 * (1 + np.abs(v) @ np.abs(D).T).max(axis=0)
         self.t_sup_hi = (v @ D.T).max(axis=0) + 1e-9 * (1 + np.abs(v) @ np.abs(D).T).max(axis=0)
 
-    def _evaluate(self, pi: NDArray[np.int64], pj: NDArray[np.int64]):
+    def _evaluate(self, pi: NDArray[np.int64], pj: NDArray[np.int64], floor: NDArray | None):
         ci, cj = self.ci, self.cj
         rel_lo = cj.lo[pj, :2] - ci.hi[pi, :2]
         rel_hi = cj.hi[pj, :2] - ci.lo[pi, :2]
@@ -290,6 +305,8 @@ class _PairNodes:
         row_min = lo @ Hp.T + hi @ Hn.T + dw_lo @ Hp.T + dw_hi @ Hn.T
         keep &= np.all(row_min <= self.d + 1e-9 * (1.0 + np.abs(self.d)), axis=1)
         pi, pj, lo, hi = pi[keep], pj[keep], lo[keep], hi[keep]
+        if floor is not None:
+            floor = floor[keep]
         D = self.D
         lb = np.minimum(lo[:, None, :] * D[None], hi[:, None, :] * D[None]).sum(axis=2)
         ub = np.maximum(lo[:, None, :] * D[None], hi[:, None, :] * D[None]).sum(axis=2)
@@ -303,18 +320,48 @@ class _PairNodes:
                       axis=1)  # fmt: skip
         pi, pj = pi[keep], pj[keep]
         lb = np.maximum(lb[keep], self.t_sup_lo - dw_max[keep])
+        if floor is not None:
+            lb = np.maximum(lb, floor[keep])
         # a node that cannot beat a member of the set in any direction cannot lower any offset
         useful = np.any(lb <= self.upper, axis=1)
         return pi[useful], pj[useful], lb[useful]
 
-    def add(self, pi: NDArray[np.int64], pj: NDArray[np.int64]) -> None:
-        """Evaluate candidate nodes (in chunks) and keep the ones that may matter."""
-        parts = [(self.pi, self.pj, self.lb)]
+    pi = property(lambda self: self._cells.view[:, 0], doc="Cell of agent i of each node.")
+    pj = property(lambda self: self._cells.view[:, 1], doc="Cell of agent j of each node.")
+    lb = property(lambda self: self._lb.view, doc="``(P, K)`` bounds (``inf``: closed node).")
+
+    def add(
+        self, pi: NDArray[np.int64], pj: NDArray[np.int64], floor: NDArray | None = None
+    ) -> None:
+        """Evaluate candidate nodes (in chunks) and keep the ones that may matter.
+
+        :param floor: ``(len(pi), K)`` bounds known to hold already (a split node's children
+            inherit the node's own); a node's bound is the larger of the two.
+        """
         for s in range(0, len(pi), _PAIR_CHUNK):
-            parts.append(self._evaluate(pi[s : s + _PAIR_CHUNK], pj[s : s + _PAIR_CHUNK]))
-        self.pi = np.concatenate([p[0] for p in parts])
-        self.pj = np.concatenate([p[1] for p in parts])
-        self.lb = np.concatenate([p[2] for p in parts])
+            part = slice(s, s + _PAIR_CHUNK)
+            a, b, lb = self._evaluate(pi[part], pj[part], None if floor is None else floor[part])
+            self._cells.append(np.stack([a, b], axis=1))
+            self._lb.append(lb)
+            self.n_alive += len(a)
+
+    def close(self, nodes: NDArray[np.int64]) -> None:
+        """Close ``nodes`` (their bounds no longer count); compact when most rows are closed."""
+        self._lb.view[nodes] = np.inf
+        self.n_alive -= len(nodes)
+        if self._lb.n > 4 * max(self.n_alive, 1024):
+            alive = np.nonzero(np.isfinite(self._lb.view[:, 0]))[0]
+            cells, lb = self._cells.view[alive].copy(), self._lb.view[alive].copy()
+            self._cells.n = self._lb.n = 0
+            self._cells.append(cells)
+            self._lb.append(lb)
+
+    def prune(self) -> None:
+        """Close the nodes that cannot beat a known member in any direction."""
+        lb = self._lb.view
+        useless = np.nonzero(np.isfinite(lb[:, 0]) & np.all(lb > self.upper, axis=1))[0]
+        if len(useless):
+            self.close(useless)
 
     def split(self, nodes: NDArray[np.int64]) -> int:
         """Replace ``nodes`` by their two children (halving the wider of the two cells); return
@@ -326,50 +373,118 @@ class _PairNodes:
         nodes, pi, pj, side_i = nodes[ok], pi[ok], pj[ok], side_i[ok]
         if not len(nodes):
             return 0
-        keep = np.ones(len(self.pi), dtype=bool)
-        keep[nodes] = False
-        self.pi, self.pj, self.lb = self.pi[keep], self.pj[keep], self.lb[keep]
+        pi, pj = pi.copy(), pj.copy()
+        parent_lb = self.lb[nodes].copy()
+        self.close(nodes)
         li, ri = self.ci.split(pi[side_i])
         lj, rj = self.cj.split(pj[~side_i])
         new_i = np.concatenate([li, ri, pi[~side_i], pi[~side_i]])
         new_j = np.concatenate([pj[side_i], pj[side_i], lj, rj])
-        self.add(new_i, new_j)
+        floor = np.concatenate([parent_lb[side_i], parent_lb[side_i],
+                                parent_lb[~side_i], parent_lb[~side_i]])  # fmt: skip
+        self.add(new_i, new_j, floor)
         return len(nodes)
 
 
-def _attack(
+def _violation(
     system: MultiAgentSystem,
     networks: Sequence[ReLUNetwork],
     i: int,
     j: int,
-    cells: list[_AgentCells],
-    pi: NDArray[np.int64],
-    pj: NDArray[np.int64],
+    s: NDArray[np.float64],
+    e: NDArray[np.float64],
     target: Polygon,
-    n: int,
-    rng: np.random.Generator,
-) -> NDArray[np.float64]:
-    """Relative positions of true members of the set found inside the cell pairs ``(pi, pj)``.
-
-    States are drawn in the cells (other agents anywhere in X), the noise at a corner of its box
-    or uniformly inside, the real policies and dynamics take the step, and the states whose next
-    relative position lies in ``target`` are returned (``(m, 2)``).
-    """
-    nx = system.state_dim
-    k = np.repeat(np.arange(len(pi)), n)
-    s = rng.uniform(system.x_low, system.x_high, size=(len(k), system.n_agents, nx))
-    e = rng.uniform(-1.0, 1.0, size=s.shape) * system.eps
-    for slot, (a, c) in enumerate(((i, cells[0]), (j, cells[1]))):
-        s[:, a], e[:, a] = c.sample((pi if slot == 0 else pj)[k], rng)
-    y = system.clip_state(s + e).reshape(len(k), -1)
-    flat = s.reshape(len(k), -1)
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Step true states ``s`` measured with errors ``e`` (``(n, N, nx)`` each, ``|e| <= eps``) by
+    the real policies and dynamics; return ``Δ = p_j - p_i`` and how far the next relative
+    position is outside ``target`` (``0``: the state is a member of the set)."""
+    n, nx = len(s), system.state_dim
+    y = system.clip_state(s + e).reshape(n, -1)
+    flat = s.reshape(n, -1)
     nxt = []
     for a in (i, j):
         u = np.clip(networks[a](y), system.u_low[a], system.u_high[a])
         nxt.append((flat[:, a * nx : (a + 1) * nx] @ system.A[a].T + u @ system.B[a].T
                     + system.c[a])[:, :2])  # fmt: skip
-    hit = target.contains(nxt[1] - nxt[0])
-    return (s[hit, j, :2] - s[hit, i, :2]).reshape(-1, 2)
+    rel_next = nxt[1] - nxt[0]
+    viol = np.maximum(0.0, np.max(rel_next @ target.H.T - target.d, axis=1))
+    return s[:, j, :2] - s[:, i, :2], viol
+
+
+class _Members:
+    """The best true member of the set found so far per direction (state and error).
+
+    Members come from states sampled in the deciding cell pairs and from a local search around
+    them (random steps on the positions and errors of ``i`` and ``j``, kept when they lower
+    ``c_k . Δ`` plus a penalty on leaving the target); only states the real policies take into
+    the target count. They bound each exact minimum from above and let the search drop the nodes
+    that cannot beat them.
+    """
+
+    def __init__(self, system, networks, i, j, D, target: Polygon) -> None:
+        self.system, self.networks, self.i, self.j, self.D, self.target = (
+            system, networks, i, j, D, target)  # fmt: skip
+        self.value = np.full(len(D), np.inf)
+        self.s: list[NDArray | None] = [None] * len(D)
+        self.e: list[NDArray | None] = [None] * len(D)
+
+    def offer(self, s: NDArray, e: NDArray) -> None:
+        """Keep the states of ``(s, e)`` that are members and beat the best of some direction."""
+        if not len(s):
+            return
+        rel, viol = _violation(self.system, self.networks, self.i, self.j, s, e, self.target)
+        ok = np.nonzero(viol <= 0.0)[0]
+        if not len(ok):
+            return
+        vals = rel[ok] @ self.D.T
+        best = np.argmin(vals, axis=0)
+        for k in np.nonzero(vals[best, np.arange(len(self.D))] < self.value)[0]:
+            self.value[k] = vals[best[k], k]
+            self.s[k], self.e[k] = s[ok[best[k]]].copy(), e[ok[best[k]]].copy()
+
+    def search(self, rng: np.random.Generator, population: int = 32, iters: int = 25) -> None:
+        """Local search from each direction's best member (directions without one are skipped)."""
+        sys_, i, j = self.system, self.i, self.j
+        ks = [k for k in range(len(self.D)) if self.s[k] is not None]
+        if not ks:
+            return
+        s = np.concatenate([np.repeat(self.s[k][None], population, 0) for k in ks])
+        e = np.concatenate([np.repeat(self.e[k][None], population, 0) for k in ks])
+        c = np.repeat(self.D[ks], population, axis=0)
+        rel, viol = _violation(sys_, self.networks, i, j, s, e, self.target)
+        score = np.sum(rel * c, axis=1) + 10.0 * viol
+        for it in range(iters):
+            step = 0.3 * (0.02 / 0.3) ** (it / max(1, iters - 1))
+            s2, e2 = s.copy(), e.copy()
+            for a in (i, j):
+                s2[:, a, :2] += rng.normal(scale=step, size=(len(s), 2))
+                e2[:, a] += rng.normal(scale=step, size=e2[:, a].shape) * sys_.eps[a]
+            s2 = np.clip(s2, sys_.x_low, sys_.x_high)
+            e2 = np.clip(e2, -sys_.eps, sys_.eps)
+            rel2, viol2 = _violation(sys_, self.networks, i, j, s2, e2, self.target)
+            score2 = np.sum(rel2 * c, axis=1) + 10.0 * viol2
+            better = score2 < score
+            s[better], e[better], score[better] = s2[better], e2[better], score2[better]
+            self.offer(s2[better], e2[better])
+
+
+def _sample_nodes(
+    system: MultiAgentSystem,
+    i: int,
+    j: int,
+    cells: list[_AgentCells],
+    pi: NDArray[np.int64],
+    pj: NDArray[np.int64],
+    n: int,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``n`` states and errors per cell pair ``(pi, pj)`` (other agents anywhere in X)."""
+    k = np.repeat(np.arange(len(pi)), n)
+    s = rng.uniform(system.x_low, system.x_high, size=(len(k), system.n_agents, system.state_dim))
+    e = rng.uniform(-1.0, 1.0, size=s.shape) * system.eps
+    for slot, (a, c) in enumerate(((i, cells[0]), (j, cells[1]))):
+        s[:, a], e[:, a] = c.sample((pi if slot == 0 else pj)[k], rng)
+    return s, e
 
 
 def cell_offsets(
@@ -429,13 +544,16 @@ def cell_offsets(
     pairs = _PairNodes(cells[0], cells[1], H, d, t_lo, t_hi, D)
     rng = np.random.default_rng(seed)
     target_poly = Polygon(H, d)
+    members = _Members(system, networks, i, j, D, target_poly)
     if samples:
-        members = rbpua_samples(system, networks, i, j, int(samples), rng, target=target_poly)
-        if len(members):
-            pairs.upper = (members @ D.T).min(axis=0)
+        s0 = sample_states(system, i, j, int(samples), rng, target=target_poly)
+        e0 = rng.uniform(-1.0, 1.0, size=s0.shape) * system.eps
+        members.offer(s0, e0)
+        members.search(rng)
+        pairs.upper = members.value.copy()
     pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
     rounds, stopped_by = 0, "rounds"
-    while len(pairs.pi):
+    while pairs.n_alive:
         if time.perf_counter() - t0 > time_limit:
             stopped_by = "time_limit"
             break
@@ -457,16 +575,18 @@ def cell_offsets(
         rounds += 1
         if attack and rounds % attack_every == 0:
             best = np.unique(np.argmin(pairs.lb, axis=0))
-            found = _attack(system, networks, i, j, cells, pairs.pi[best], pairs.pj[best],
-                            target_poly, attack, rng)  # fmt: skip
-            if len(found):
-                pairs.upper = np.minimum(pairs.upper, (found @ D.T).min(axis=0))
+            members.offer(*_sample_nodes(system, i, j, cells, pairs.pi[best], pairs.pj[best],
+                                         attack, rng))  # fmt: skip
+            members.search(rng)
+            if np.any(members.value < pairs.upper):
+                pairs.upper = np.minimum(pairs.upper, members.value)
+                pairs.prune()
             if np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
                 stopped_by = "gap"
                 break
-    empty = len(pairs.pi) == 0
+    empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
     return CellSearchResult(
-        offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), len(pairs.pi),
+        offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
         rounds, time.perf_counter() - t0, stopped_by,
     )  # fmt: skip

@@ -168,6 +168,8 @@ class VerifyOptions:
 
     def extra_options(self) -> dict[str, Any]:
         """The options :func:`shield.certificate.build_certificate` records beyond its own."""
+        if self.method == "cells":  # the MILP's options play no part
+            return {"method": "cells", "margin": CELL_MARGIN_RULE}
         return {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
                 "obbt": self.obbt, "method": self.method}  # fmt: skip
 
@@ -185,6 +187,10 @@ class VerifyOptions:
             next_state_in_domain=self.next_state_in_domain, time_limit=self.time_limit,
             extra_options=self.extra_options(),
         )  # fmt: skip
+
+
+CELL_MARGIN_RULE = "offset = cell_bound - 1e-6 * (1 + |cell_bound|)"
+"""The certificate's ``margin`` for ``method="cells"`` (:func:`shield.rebar.offset_margin`)."""
 
 
 def _directions(directions: ArrayLike) -> NDArray[np.float64]:

@@ -35,3 +35,28 @@ def test_verify_rejects_wrong_policy_count(tmp_path, reference, capsys):
                str(tmp_path / "c.json")])  # fmt: skip
     assert rc == 2
     assert "--policies" in capsys.readouterr().err
+
+
+def test_verify_method_cells(tmp_path, reference, capsys):
+    """``--method cells`` writes a certificate with cell-bound offsets below the MILP's exact
+    reference and the best members found above them; the shield loads it like any other."""
+    import numpy as np
+
+    pols = [str(REFERENCE / "rebar-policies/single_integrator" / f"avoid_agent_{k}_19.npz")
+            for k in (1, 2)]  # fmt: skip
+    out = tmp_path / "cert-cells.json"
+    rc = main(["verify", "--scenario", "rvo-pair-si", "--policies", *pols, "--directions", "8",
+               "--method", "cells", "--time-limit", "2", "--out", str(out), "--no-progress",
+               "--no-cache"])  # fmt: skip
+    assert rc == 0
+    cert = load_certificate(out)
+    assert cert.data["options"]["method"] == "cells"
+    assert "cell_bound" in cert.data["options"]["margin"]
+    step = cert.data["pairs"][0]["steps"][0]
+    assert step["status"] == ["cell_bound"] * 8
+    off = np.array(step["offsets"], float)
+    members = np.array([np.inf if m is None else m for m in step["profile"]["members_min"]])
+    assert np.all(off <= members)
+    far = cert.check(np.array([2.0, 2.0, 0, 0, 8.0, 8.0, 0, 0]))  # 6 apart: beyond any reach
+    near = cert.check(np.array([5.0, 5.0, 0, 0, 5.5, 5.0, 0, 0]))  # inside the collision box
+    assert far.certified.tolist() == [[True]] and near.certified.tolist() == [[False]]
