@@ -129,6 +129,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self.backup = list(backup) if backup is not None else load_certified_policies(cert)
         check_policies(cert, self.backup)
         self._backup_stack = NetworkStack(self.backup)
+        self._backup_stacked = self._backup_stack._stacked
         # The shield's prediction test: step 1 the collision set, step 2 the one-step RBPOA.
         collision = (-system.collision.H, -system.collision.d)
         self._predict = OnlineChecker(
@@ -161,7 +162,11 @@ class ShieldWrapper(BaseParallelWrapper):
             [p for p, pair in enumerate(self.checker.pairs) if k in pair]
             for k in range(system.n_agents)
         ]
+        pairs = self.checker.pairs
+        self._agent_pair_tuples = [tuple(pairs[p] for p in mine) for mine in self._agent_pairs]
         self._agents = list(base.possible_agents)  # fixed for the env's lifetime
+        self._zero_norms = [0.0] * system.n_agents
+        self._no_switch_list = [False] * system.n_agents
         self._u_low, self._u_high = system.u_low, system.u_high
         self._domain_sign = np.array([-1.0, 1.0])[:, None, None]  # (2, 1, 1)
         self._domain_bound = np.stack([-system.x_low, system.x_high])  # (2, N, 4)
@@ -203,7 +208,8 @@ class ShieldWrapper(BaseParallelWrapper):
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
         if self.mode != "shield" or event is not None:  # else _shield's last prediction holds
-            nxt = self._next_state(self._measurement(), applied)
+            # shield mode applies controls in U (clipped proposals or backups): no second clip
+            nxt = self._next_state(self._measurement(), applied, clipped=self.mode == "shield")
             self._next_in_domain = self._all_in_domain(nxt)
         next_in_domain = not self._outside and self._next_in_domain
         obs, rewards, terms, truncs, infos = self.env.step(actions)
@@ -269,9 +275,12 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def _backup_actions(self) -> NDArray[np.float64]:
         measured = self._base.core.measured[0]  # (M, N, 4): M = 1 shared, N independent
-        n = self._system.n_agents
-        inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
-        return self._system.clip_control(self._backup_stack(inputs))
+        inputs = measured.reshape(measured.shape[0], -1)
+        if not self._backup_stacked:  # one call per network: one input row each
+            inputs = np.broadcast_to(inputs, (self._system.n_agents, inputs.shape[1]))
+        # stacked layers broadcast a shared (1, N*4) measurement over the agents themselves
+        u = np.minimum(self._backup_stack(inputs), self._u_high)  # == system.clip_control
+        return np.maximum(u, self._u_low, out=u)
 
     def _next_state(self, y: NDArray, u: NDArray, clipped: bool = False) -> NDArray[np.float64]:
         """``A y + B clip(u) + c`` for every agent: the centre of the next-state box.
@@ -382,6 +391,8 @@ class ShieldWrapper(BaseParallelWrapper):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
         if self._all_certified:
             per_agent = [[] for _ in self._agent_pairs]
+        elif self._outside:  # nothing is certified outside the domain: every agent's pairs
+            per_agent = [list(mine) for mine in self._agent_pair_tuples]
         else:
             pairs = self.checker.pairs
             bad = (~self._certified).tolist()
@@ -399,11 +410,13 @@ class ShieldWrapper(BaseParallelWrapper):
                     }
             return infos
         diff = applied - proposed
-        diff *= diff
-        norms = np.sqrt(np.add.reduce(diff, axis=1)).tolist()  # == np.linalg.norm(., axis=1)
-        rows = zip(
-            self._agents, per_agent, switched.tolist(), proposed, applied, norms, strict=True
-        )
+        if switched is self._no_switch and not diff.any():  # accepted as proposed (unclipped)
+            norms, flags = self._zero_norms, self._no_switch_list  # == the general values
+        else:
+            diff *= diff
+            norms = np.sqrt(np.add.reduce(diff, axis=1)).tolist()  # == np.linalg.norm(., axis=1)
+            flags = switched.tolist()
+        rows = zip(self._agents, per_agent, flags, proposed, applied, norms, strict=True)
         for a, mine, intervened, prop, app, norm in rows:
             info = infos.get(a)
             if info is not None:

@@ -2,7 +2,8 @@
 
 ``ReferenceShield`` is the wrapper with the shield step and the info annotation of the general
 path (the implementation before the fast paths: every step runs the switching loop from an empty
-switched set, clips twice, builds the infos key by key). Both wrappers see the same episodes and
+switched set, clips twice, evaluates the backups on one input row per network, builds the infos
+key by key). Both wrappers see the same episodes and
 the same proposals, a mix that reaches every outcome (accepted, overridden, no certified option,
 outside the domain), and must agree on every applied action, reward and info.
 """
@@ -29,6 +30,12 @@ class ReferenceShield(ShieldWrapper):
     def _predicted_unsafe(self, nxt):
         center = (nxt[self._pj, :2] - nxt[self._pi, :2])[None]
         return self._predict_hits(center)[0]  # the batched test
+
+    def _backup_actions(self):
+        measured = self._base.core.measured[0]  # every network gets its own input row
+        n = self._system.n_agents
+        inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
+        return self._system.clip_control(self._backup_stack(inputs))
 
     def _shield(self, proposed):
         system = self._system
