@@ -6,21 +6,25 @@ like the paper's vector-field ones, which put almost all their weight on their o
 position, that exactness is costly (88 binaries for a ``vector-field-10`` pair, whose MILPs do not
 close within minutes) and buys little. This module bounds each agent on its own:
 
-* the own true state ``s_a`` of agent ``a`` is split into boxes (*cells*). For a cell, the policy's
-  input lies in the box of the cell grown by the noise radius (within the measurement domain) on
-  ``a``'s own components and in the whole measurement domain on every other component (the
-  partner's included: the correlation is given up, which only enlarges the set). Linear bound
-  propagation (:func:`shield.crown.linear_bounds`) bounds the raw control; clipped to U and pushed
-  through ``p'_a - p_a = ((A_a - I) s_a + B_a u_a + c_a)[:2]`` it bounds the cell's one-step
-  displacement ``w_a`` by a box ``W_a``;
-* a pair of cells ``(Q_i, Q_j)`` can reach the target ``H (p'_j - p'_i) <= d`` only if
-  ``Δ = p_j - p_i`` lies in the box ``Q_j - Q_i`` and in ``T - (W_j - W_i)`` (``T`` the target's
-  bounding box), and no row of ``H`` is violated over those boxes. Every pair that survives
-  contributes ``min c_k . Δ`` over its box; the smallest contribution over the surviving pairs is a
-  lower bound on the true ``min c_k . Δ``, the RBPOA's offset;
-* the search repeatedly splits the two cells of the pair that attains each direction's minimum
-  (along the dimension whose width matters most), which raises the minima, until the time budget
-  is spent or the deciding cells are tiny.
+* a *cell* of agent ``a`` is a box of its own true state ``s_a`` and of its measurement error
+  ``e_a``. The policy's input then lies in ``clip(s_a + e_a)`` on ``a``'s own components and in
+  the whole measurement domain on every other component (the partner's included: that
+  correlation is given up, which only enlarges the set). Linear bound propagation
+  (:func:`shield.crown.linear_bounds`) through the policy with its clip as one more ReLU layer
+  bounds the control and, per direction ``c_k``, the range of ``c_k . w_a`` of the one-step
+  displacement ``w_a = p'_a - p_a = ((A_a - I) s_a + B_a u_a + c_a)[:2]``;
+* a *node* is a pair of cells ``(Q_i, Q_j)``. It can reach the target ``H (p'_j - p'_i) <= d``
+  only if ``Δ = p_j - p_i`` lies in the box ``Q_j - Q_i`` and in ``T - (W_j - W_i)`` (``T`` the
+  target's bounding box, ``W`` the displacement boxes), and no row of ``H`` and no direction's
+  support is violated. A surviving node contributes a lower bound on ``c_k . Δ`` over it; the
+  smallest contribution over the surviving nodes is a lower bound on the true ``min c_k . Δ``,
+  the RBPOA's offset;
+* each round splits the nodes close to some direction's minimum (the wider of their two cells,
+  along the dimension that matters most); children keep their parent's bounds where those are
+  tighter. True members of the set (states stepped by the real policies into the target, from
+  sampling and a local search) bound every minimum from above; a node that cannot beat them in
+  any direction is dropped. The search stops at the time budget, when every offset is within
+  ``gap`` of a member, or when the deciding cells are tiny.
 
 Every step of this is a relaxation, so the offsets are sound at every moment of the search; the
 constraint ``next_state_in_domain`` is not used (dropping it only enlarges the set). The bounds
