@@ -35,8 +35,9 @@ policies), and the price of this method is that gap, never soundness.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -509,6 +510,7 @@ def cell_offsets(
     attack: int = 2_000,
     attack_every: int = 5,
     gap: float = 1e-3,
+    progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
 
@@ -534,6 +536,9 @@ def cell_offsets(
         (this many per node) look for members of the set below the best one known; ``0``: none.
     :param attack_every: see ``attack``.
     :param gap: stop when every offset is within ``gap`` of the best member known.
+    :param progress: called with the number of directions' worth of the time budget spent since
+        the last call (``len(directions)`` in all by the end), so a progress bar counting one
+        MILP per direction moves with the search.
     """
     t0 = time.perf_counter()
     D = np.asarray(directions, dtype=np.float64)
@@ -556,8 +561,16 @@ def cell_offsets(
         members.search(rng)
         pairs.upper = members.value.copy()
     pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
-    rounds, stopped_by = 0, "rounds"
+    rounds, stopped_by, reported = 0, "rounds", 0
+
+    def report(done: int) -> None:
+        nonlocal reported
+        if progress is not None and done > reported:
+            progress(done - reported)
+            reported = done
+
     while pairs.n_alive:
+        report(min(len(D) - 1, int(len(D) * (time.perf_counter() - t0) / time_limit)))
         if time.perf_counter() - t0 > time_limit:
             stopped_by = "time_limit"
             break
@@ -588,6 +601,7 @@ def cell_offsets(
             if np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
                 stopped_by = "gap"
                 break
+    report(len(D))
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
     return CellSearchResult(

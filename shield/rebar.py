@@ -344,9 +344,7 @@ def _solve_step_cells(
     progress: Callable[[int], Any] | None,
 ) -> StepResult:
     check_pair_networks(system, networks, i, j)
-    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds)
-    if progress is not None:
-        progress(len(D))
+    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds, progress=progress)
     if res.empty:
         return StepResult(D.copy(), [None] * len(D), True, [STATUS_INFEASIBLE] * len(D), True,
                           seconds_milp=[res.seconds / len(D)] * len(D), nodes=[0] * len(D),

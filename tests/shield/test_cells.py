@@ -109,7 +109,10 @@ def test_vector_field_cells_contain_every_sampled_member(vf_pair):
 def test_cells_two_steps_nest(vf_pair):
     system, nets = vf_pair
     D = unit_directions(12)
-    res = verify_pair(system, nets, 2, 5, D, steps=2, method="cells", time_limit=2.0)
+    ticks: list[int] = []
+    res = verify_pair(system, nets, 2, 5, D, steps=2, method="cells", time_limit=2.0,
+                      progress=ticks.append)  # fmt: skip
+    assert sum(ticks) == 2 * len(D) and len(ticks) > 2  # the bar moves during the search
     one, two = (st.polygon for st in res.steps)
     assert one is not None and two is not None
     # the second step bounds the states whose next relative position lies in the first RBPOA
