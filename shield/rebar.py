@@ -54,6 +54,24 @@ __all__ = [
 
 MIP_REL_GAP = 1e-6
 MIP_ABS_GAP = 1e-7
+HIGHS_MIP_OPTIONS: dict[str, Any] = {
+    "mip_heuristic_run_rins": False,
+    "mip_heuristic_run_rens": False,
+    "mip_allow_cut_separation_at_nodes": False,
+}
+"""HiGHS options of every direction's MILP, chosen by measurement (``benchmarks/bench_verify.py``).
+
+The RINS and RENS heuristics solve sub-MIPs at the root; on the reference pairs they take about
+half of the time and find nothing the shared pool of incumbents (``Highs.setSolution``) does not
+already give: without them the single-integrator pair takes 36 s instead of 68 s in one process,
+the double-integrator pair 27-31 s instead of 62 s, with the same offsets. Cut separation below
+the root costs more than the nodes it saves on the single-integrator pair (27 s instead of 37 s
+without it; the double-integrator pair is unchanged). Neither changes what is proved: heuristics
+only look for feasible points and cuts only tighten relaxations, so the offset is still HiGHS's
+dual bound. Measured and kept at their defaults: the feasibility-jump and root reduced-cost
+heuristics, the heuristic effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1
+and 16 are slower), symmetry detection, restarts and presolve.
+"""
 STATUS_OPTIMAL = "optimal"
 STATUS_TIME_LIMIT = "time_limit"
 STATUS_INFEASIBLE = "infeasible"
@@ -246,7 +264,9 @@ def _solve_step(
     _released_noise_bug: bool,
 ) -> StepResult:
     kw = dict(next_state_in_domain=next_state_in_domain, _released_noise_bug=_released_noise_bug)
-    options: dict[str, Any] = {"mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap}
+    options: dict[str, Any] = {
+        **HIGHS_MIP_OPTIONS, "mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap,
+    }  # fmt: skip
     if time_limit is not None:
         if not np.isfinite(time_limit) or time_limit <= 0:
             raise ValueError(f"time_limit: must be positive seconds, got {time_limit!r}")

@@ -135,6 +135,12 @@ class _Spec:
         return DirectionSolver(model, self.options)
 
 
+CHUNKS_PER_WORKER = 4
+"""Angular runs of directions handed out per worker process: more runs balance the load, fewer
+share more incumbents. Measured on the reference pairs with 2 workers (two repeats each): 2 runs
+per worker 19.3 s / 15.4 s (single / double integrator), 4 runs 17.1 s / 12.1 s, 8 runs
+15.4 s / 14.4 s."""
+
 _WORKER: dict[str, Any] = {}
 
 
@@ -204,8 +210,8 @@ def solve_directions(
             if res.status == "infeasible":
                 break
         return out, solver.model.n_binaries
-    # two chunks per worker so the load balances; a worker's pool persists across its chunks
-    chunks = _chunks(D, min(len(D), 2 * workers))
+    # a few chunks per worker so the load balances; a worker's pool persists across its chunks
+    chunks = _chunks(D, min(len(D), CHUNKS_PER_WORKER * workers))
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
                              initargs=(spec,)) as pool:  # fmt: skip
