@@ -1,7 +1,8 @@
 """The proof side of rebar-env: policies as ReLU networks, the ReBAR verifier and certificates.
 
 Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interval and LP bounds),
-:mod:`shield.milp` (the pair MILP), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
+:mod:`shield.milp` (the pair MILP), :mod:`shield.cells` and :mod:`shield.crown` (the cell bound,
+``method="cells"``), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
 :mod:`shield.certificate` (the certificate file), :mod:`shield.parallel` (ReBAR-MA: all pairs
 in parallel, resume, cache), :mod:`shield.rbpua` (sampled under-approximations)
 and :mod:`shield.plot` (figures); the online check (:mod:`shield.online`) and the runtime
