@@ -309,7 +309,21 @@ class RebarParallelEnv(ParallelEnv):
                 f"actions[{self.possible_agents[bad]!r}]: NaN or infinite control "
                 f"{buf[0, bad].tolist()}"
             )
-        obs, rew, term, trunc, _ = self.core._advance(buf)  # buf was validated above
+        return self._step_controls(buf)
+
+    def _step_controls(
+        self, controls: NDArray[np.float64]
+    ) -> tuple[
+        dict[str, NDArray[np.float32]],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        """:meth:`step` without its input checks, for callers that hold the controls as an
+        array already (the shield wrapper): ``controls`` is a finite float64 ``(1, N, 2)`` array
+        in agent order, and the episode is running. Not copied or kept."""
+        obs, rew, term, trunc, _ = self.core._advance(controls)
         agents = self.agents
         observations = dict(zip(agents, obs[0], strict=True))
         rewards = dict(zip(agents, rew[0].tolist(), strict=True))

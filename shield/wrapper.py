@@ -101,6 +101,7 @@ class ShieldWrapper(BaseParallelWrapper):
             cert = load_certificate(certificate)
         base = env.unwrapped
         self._base = base
+        self._direct = env is base and hasattr(base, "_step_controls")
         system: MultiAgentSystem = base.system
         if cert.system.measurement != system.measurement:
             raise ValueError(
@@ -200,10 +201,19 @@ class ShieldWrapper(BaseParallelWrapper):
                 if a not in actions or np.shape(actions[a]) != (2,):
                     raise ValueError(f"actions[{a!r}]: expected a control of shape (2,)") from None
             raise ValueError("actions: expected one numeric control of shape (2,) per agent")
+        if len(actions) != len(agents):
+            extra = sorted(set(actions) - set(agents), key=str)
+            raise ValueError(f"actions: unknown agent(s) {extra}")
         applied, switched, event = proposed, self._no_switch, None
+        # Wrapping the env itself, with the episode running, the applied array goes to the env
+        # without a dict round trip; anything else takes the env's own ``step`` (and errors).
+        direct = self._direct and bool(self._base.agents)
         if self.mode == "shield":
-            applied, switched, event = self._shield(proposed)
-            actions = dict(zip(agents, applied, strict=True))  # the rows of ``applied``
+            applied, switched, event = self._shield(proposed)  # raises on NaN or inf
+            if not direct:
+                actions = dict(zip(agents, applied, strict=True))  # the rows of ``applied``
+        elif direct:
+            direct = bool(np.isfinite(proposed).all())
         # The true state is in X now (proved by the measurement or by the last prediction); if
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
@@ -212,7 +222,10 @@ class ShieldWrapper(BaseParallelWrapper):
             nxt = self._next_state(self._measurement(), applied, clipped=self.mode == "shield")
             self._next_in_domain = self._all_in_domain(nxt)
         next_in_domain = not self._outside and self._next_in_domain
-        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        if direct:
+            obs, rewards, terms, truncs, infos = self._base._step_controls(applied[None])
+        else:
+            obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
         t = self._totals
         t["steps"] += 1

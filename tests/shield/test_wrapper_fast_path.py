@@ -3,7 +3,7 @@
 ``ReferenceShield`` is the wrapper with the shield step and the info annotation of the general
 path (the implementation before the fast paths: every step runs the switching loop from an empty
 switched set, clips twice, evaluates the backups on one input row per network, builds the infos
-key by key). Both wrappers see the same episodes and
+key by key, passes a dict of actions to the env's ``step``). Both wrappers see the same episodes and
 the same proposals, a mix that reaches every outcome (accepted, overridden, no certified option,
 outside the domain), and must agree on every applied action, reward and info.
 """
@@ -25,7 +25,12 @@ from shield.wrapper import ShieldWrapper
 
 
 class ReferenceShield(ShieldWrapper):
-    """The general path: the switching loop on every step, no shortcuts."""
+    """The general path: the switching loop on every step, no shortcuts, and the actions handed
+    to the env's own ``step`` as a dict."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._direct = False
 
     def _predicted_unsafe(self, nxt):
         center = (nxt[self._pj, :2] - nxt[self._pi, :2])[None]
@@ -200,3 +205,19 @@ def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
         assert events.get((None, True, True), 0) + events.get((None, True, False), 0) > 50
     else:
         assert {k[2] for k in events} == {True, False}, events
+
+
+@pytest.mark.parametrize("mode", ["flag", "shield"])
+def test_bad_actions_raise_the_envs_errors_through_the_direct_path(tmp_path, mode):
+    cert = _box_certificate(tmp_path, 3, radius=1.2)
+    env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3), cert, mode=mode)
+    env.reset(seed=0)
+    good = {a: np.zeros(2) for a in env.possible_agents}
+    with pytest.raises(ValueError, match="agent_1.*NaN"):
+        env.step({**good, "agent_1": np.array([np.nan, 0.0])})
+    with pytest.raises(ValueError, match="unknown agent"):
+        env.step({**good, "agent_9": np.zeros(2)})
+    with pytest.raises(ValueError, match="agent_2"):
+        env.step({a: u for a, u in good.items() if a != "agent_2"})
+    env.step(good)  # the failed calls did not advance the env
+    assert env.unwrapped.core.steps[0] == 1
