@@ -220,15 +220,12 @@ class OnlineChecker:
 
         :return: ``(certified (P,), outside_domain)``.
         """
+        if not assume_in_domain and not bool(((x > self._open_lo) & (x < self._open_hi)).all()):
+            return np.zeros(len(self.pairs), dtype=bool), True  # nothing to test outside X
         center = self._pair_diff @ x[:, POSITION]  # (P, 2): p_j - p_i, exactly
         missed = _separated_one(
             center, self._dirs_pt, self._dirs_shared, self._threshold_pt, self.n_steps, steps
         )
-        outside = not assume_in_domain and not bool(
-            ((x > self._open_lo) & (x < self._open_hi)).all()
-        )
-        if outside:
-            return np.zeros_like(missed), True
         return missed, False
 
     def check_polytope(self, pair: int, A: ArrayLike, b: ArrayLike, *, steps: int = 1) -> bool:
