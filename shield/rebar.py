@@ -58,19 +58,27 @@ HIGHS_MIP_OPTIONS: dict[str, Any] = {
     "mip_heuristic_run_rins": False,
     "mip_heuristic_run_rens": False,
     "mip_allow_cut_separation_at_nodes": False,
+    "mip_pool_soft_limit": 3,
+    "mip_allow_restart": False,
 }
-"""HiGHS options of every direction's MILP, chosen by measurement (``benchmarks/bench_verify.py``).
+"""HiGHS options of every direction's MILP, chosen by measurement (``benchmarks/bench_verify.py``
+and, side by side in one run, ``benchmarks/bench_highs_options.py``).
 
 The RINS and RENS heuristics solve sub-MIPs at the root; on the reference pairs they take about
 half of the time and find nothing the shared pool of incumbents (``Highs.setSolution``) does not
 already give: without them the single-integrator pair takes 36 s instead of 68 s in one process,
 the double-integrator pair 27-31 s instead of 62 s, with the same offsets. Cut separation below
 the root costs more than the nodes it saves on the single-integrator pair (27 s instead of 37 s
-without it; the double-integrator pair is unchanged). Neither changes what is proved: heuristics
-only look for feasible points and cuts only tighten relaxations, so the offset is still HiGHS's
-dual bound. Measured and kept at their defaults: the feasibility-jump and root reduced-cost
-heuristics, the heuristic effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1
-and 16 are slower), symmetry detection, restarts and presolve.
+without it; the double-integrator pair is unchanged). At the root, HiGHS's separators (mostly
+the path-aggregation c-MIR cuts) took about 40% of the double-integrator time without moving the
+root bound; a cut pool of at most 3 cuts and no restarts (a restart repeats the root) cut the
+reference pairs on 2 workers from 19.1 s to 16.5 s and from 13.4 s to 8.4 s (medians of two
+interleaved repeats). None of this changes what is proved: heuristics only look for feasible
+points and cuts only tighten relaxations, so the offset is still HiGHS's dual bound. Measured and
+kept at their defaults: the feasibility-jump and root reduced-cost heuristics, the heuristic
+effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1 and 16 are slower; 2, 4
+and 12 within noise), symmetry detection, presolve, the LP age limit and the dual simplex edge
+weights.
 """
 STATUS_OPTIMAL = "optimal"
 STATUS_TIME_LIMIT = "time_limit"

@@ -139,7 +139,9 @@ CHUNKS_PER_WORKER = 4
 """Angular runs of directions handed out per worker process: more runs balance the load, fewer
 share more incumbents. Measured on the reference pairs with 2 workers (two repeats each): 2 runs
 per worker 19.3 s / 15.4 s (single / double integrator), 4 runs 17.1 s / 12.1 s, 8 runs
-15.4 s / 14.4 s."""
+15.4 s / 14.4 s. Re-measured with the cut-pool limit and no restarts (two repeats): 2 runs
+16.4-16.5 s / 8.7-8.9 s, 4 runs 16.4-17.3 s / 8.3-9.0 s, 8 runs 15.5-15.6 s / 8.9-9.6 s, all
+within the machine's noise, so 4 stays."""
 
 _WORKER: dict[str, Any] = {}
 
