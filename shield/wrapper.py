@@ -217,11 +217,14 @@ class ShieldWrapper(BaseParallelWrapper):
         # The true state is in X now (proved by the measurement or by the last prediction); if
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
-        if self.mode != "shield" or event is not None:  # else _shield's last prediction holds
-            # shield mode applies controls in U (clipped proposals or backups): no second clip
-            nxt = self._next_state(self._measurement(), applied, clipped=self.mode == "shield")
-            self._next_in_domain = self._all_in_domain(nxt)
-        next_in_domain = not self._outside and self._next_in_domain
+        if self._outside:  # the measurement does not bound the true state: nothing to predict
+            next_in_domain = False
+        else:
+            if self.mode != "shield" or event is not None:  # else _shield's prediction holds
+                # shield mode applies controls in U (clipped proposals or backups): no 2nd clip
+                nxt = self._next_state(self._measurement(), applied, clipped=self.mode == "shield")
+                self._next_in_domain = self._all_in_domain(nxt)
+            next_in_domain = self._next_in_domain
         if direct:
             obs, rewards, terms, truncs, infos = self._base._step_controls(applied[None])
         else:
