@@ -30,15 +30,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_verify import CASES, SHARED  # noqa: E402  (the same reference cases)
+
 import shield.rebar as rebar  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.network import load_network  # noqa: E402
 
-SHARED = ROOT.parent / "shared" / "reference"
-CASES = {
-    "si": ("single_integrator_epoch19", "rvo-pair-si"),
-    "di": ("double_integrator_epoch15", "rvo-pair-di"),
-}
 DROPPED = {
     "current": (),
     "-pool": ("mip_pool_soft_limit",),

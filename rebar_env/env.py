@@ -26,6 +26,16 @@ from rebar_env.rendering import Renderer
 from rebar_env.scenarios import SCENARIOS, Scenario, make_scenario
 from rebar_env.system import MEASUREMENT_MODELS
 
+StepReturn = tuple[
+    dict[str, NDArray[np.float32]],
+    dict[str, float],
+    dict[str, bool],
+    dict[str, bool],
+    dict[str, dict[str, Any]],
+]
+"""What :meth:`RebarParallelEnv.step` returns: observations, rewards, terminations, truncations
+and infos, one entry per agent."""
+
 __all__ = [
     "ENVIRONMENTS",
     "ENV_IDS",
@@ -268,13 +278,7 @@ class RebarParallelEnv(ParallelEnv):
 
     def step(
         self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, NDArray[np.float32]],
-        dict[str, float],
-        dict[str, bool],
-        dict[str, bool],
-        dict[str, dict[str, Any]],
-    ]:
+    ) -> StepReturn:
         """Apply every agent's control and advance one step.
 
         :param actions: one control ``(2,)`` per agent in :attr:`agents`.
@@ -313,13 +317,7 @@ class RebarParallelEnv(ParallelEnv):
 
     def _step_controls(
         self, controls: NDArray[np.float64]
-    ) -> tuple[
-        dict[str, NDArray[np.float32]],
-        dict[str, float],
-        dict[str, bool],
-        dict[str, bool],
-        dict[str, dict[str, Any]],
-    ]:
+    ) -> StepReturn:
         """:meth:`step` without its input checks, for callers that hold the controls as an
         array already (the shield wrapper): ``controls`` is a finite float64 ``(1, N, 2)`` array
         in agent order, and the episode is running. Not copied or kept."""
