@@ -287,6 +287,15 @@ class RebarParallelEnv(ParallelEnv):
         """
         if not self.agents:
             raise RuntimeError("step: the episode has ended (or never started); call reset()")
+        return self._step_controls(self._controls(actions))
+
+    def _controls(self, actions: dict[str, Any]) -> NDArray[np.float64]:
+        """The validated controls of ``actions``, ``(1, N, 2)`` in agent order (the env's own
+        buffer: the next call overwrites it). The one place that checks actions; the shield
+        wrapper calls it to raise these errors.
+
+        :raises ValueError: a missing or unknown agent, a wrong shape, NaN or inf (naming it).
+        """
         buf = self._action_buf
         for i, agent in enumerate(self.possible_agents):
             try:
@@ -313,7 +322,7 @@ class RebarParallelEnv(ParallelEnv):
                 f"actions[{self.possible_agents[bad]!r}]: NaN or infinite control "
                 f"{buf[0, bad].tolist()}"
             )
-        return self._step_controls(buf)
+        return buf
 
     def _step_controls(
         self, controls: NDArray[np.float64]

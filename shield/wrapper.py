@@ -101,7 +101,7 @@ class ShieldWrapper(BaseParallelWrapper):
             cert = load_certificate(certificate)
         base = env.unwrapped
         self._base = base
-        self._direct = env is base and hasattr(base, "_step_controls")
+        self._direct = env is base  # the env itself: controls go to it as an array
         system: MultiAgentSystem = base.system
         if cert.system.measurement != system.measurement:
             raise ValueError(
@@ -196,24 +196,22 @@ class ShieldWrapper(BaseParallelWrapper):
             proposed = np.array([actions[a] for a in agents], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
             proposed = None
-        if proposed is None or proposed.shape != (len(agents), 2):
-            for a in agents:
-                if a not in actions or np.shape(actions[a]) != (2,):
-                    raise ValueError(f"actions[{a!r}]: expected a control of shape (2,)") from None
-            raise ValueError("actions: expected one numeric control of shape (2,) per agent")
-        if len(actions) != len(agents):
-            extra = sorted(set(actions) - set(agents), key=str)
-            raise ValueError(f"actions: unknown agent(s) {extra}")
+        if (
+            proposed is None
+            or proposed.shape != (len(agents), 2)
+            or len(actions) != len(agents)
+            or not np.isfinite(proposed).all()
+        ):
+            self._base._controls(actions)  # the env's own check raises, naming the agent
+            raise ValueError("actions: expected one finite control of shape (2,) per agent")
         applied, switched, event = proposed, self._no_switch, None
         # Wrapping the env itself, with the episode running, the applied array goes to the env
-        # without a dict round trip; anything else takes the env's own ``step`` (and errors).
+        # without a dict round trip (the proposals are checked above); else the env's ``step``.
         direct = self._direct and bool(self._base.agents)
         if self.mode == "shield":
-            applied, switched, event = self._shield(proposed)  # raises on NaN or inf
+            applied, switched, event = self._shield(proposed)
             if not direct:
                 actions = dict(zip(agents, applied, strict=True))  # the rows of ``applied``
-        elif direct:
-            direct = bool(np.isfinite(proposed).all())
         # The true state is in X now (proved by the measurement or by the last prediction); if
         # the exact prediction of the next state with the applied actions stays in X, it will be
         # in X then too, whatever the next measurement looks like.
@@ -351,10 +349,6 @@ class ShieldWrapper(BaseParallelWrapper):
         nothing offends, returns at once without the backup policies. Otherwise
         :meth:`_switch` grows the switched set from that first pass.
         """
-        if not np.isfinite(proposed).all():
-            bad = int(np.argwhere(~np.isfinite(proposed).all(axis=1))[0, 0])
-            agent = self._agents[bad]
-            raise ValueError(f"actions[{agent!r}]: NaN or infinite control {proposed[bad]}")
         u = np.minimum(proposed, self._u_high)  # == system.clip_control, once
         np.maximum(u, self._u_low, out=u)
         if self._outside:

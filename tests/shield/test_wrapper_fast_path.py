@@ -208,7 +208,7 @@ def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
 
 
 @pytest.mark.parametrize("mode", ["flag", "shield"])
-def test_bad_actions_raise_the_envs_errors_through_the_direct_path(tmp_path, mode):
+def test_bad_actions_raise_the_envs_errors(tmp_path, mode):
     cert = _box_certificate(tmp_path, 3, radius=1.2)
     env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3), cert, mode=mode)
     env.reset(seed=0)
@@ -219,5 +219,9 @@ def test_bad_actions_raise_the_envs_errors_through_the_direct_path(tmp_path, mod
         env.step({**good, "agent_9": np.zeros(2)})
     with pytest.raises(ValueError, match="agent_2"):
         env.step({a: u for a, u in good.items() if a != "agent_2"})
+    with pytest.raises(ValueError, match="agent_0.*shape"):
+        env.step({**good, "agent_0": np.zeros(3)})
+    with pytest.raises(ValueError, match="agent_2.*NaN or infinite"):
+        env.step({**good, "agent_2": np.array([0.0, np.inf])})
     env.step(good)  # the failed calls did not advance the env
     assert env.unwrapped.core.steps[0] == 1
