@@ -80,10 +80,15 @@ class RLConfig:
 def make_ppo(scenario: Scenario, config: RLConfig) -> Any:
     """A PPO model with ReLU actor and critic on :func:`training.vec_env.make_vec_env`.
 
+    Its logger records in memory and writes nowhere (SB3's default logger makes an empty
+    ``SB3-<date>`` folder in the temp directory on every ``learn``); pass a logger of your own
+    with ``model.set_logger`` to write one.
+
     :param scenario: the scenario.
     :param config: hyper-parameters.
     """
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     seed_everything(config.seed)
     env = make_vec_env(scenario, config.n_envs, seed=config.seed, ego=config.ego)
@@ -92,7 +97,7 @@ def make_ppo(scenario: Scenario, config: RLConfig) -> Any:
         net_arch=dict(pi=list(config.pi), vf=list(config.vf)),
         log_std_init=config.log_std_init,
     )
-    return PPO(
+    model = PPO(
         "MlpPolicy",
         env,
         n_steps=config.n_steps,
@@ -107,6 +112,8 @@ def make_ppo(scenario: Scenario, config: RLConfig) -> Any:
         device=config.device,
         verbose=0,
     )
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def actor_network(model: Any) -> ReLUNetwork:

@@ -33,6 +33,7 @@ receives a clipped copy); this VecEnv does not change that. The applied action i
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -801,12 +802,14 @@ def train_rl_shielded(
     :param mode: ``"shield"`` (override, default) or ``"flag"`` (report only).
     :param intervention_penalty: subtracted from an overridden agent's reward.
     :param horizon: steps ahead to certify.
-    :param log_formats: SB3 logger formats (default ``["csv"]`` when ``out_dir`` is given).
+    :param log_formats: SB3 logger formats (default ``["csv"]`` when ``out_dir`` is given;
+        without ``out_dir`` only ``"stdout"``, as file formats need a folder).
     :param callback: the statistics callback (default: a new :class:`ShieldStatsCallback`).
     :return: the model, the exported policy set and the summary (``summary["shield"]``).
+    :raises ValueError: file formats in ``log_formats`` without ``out_dir``.
     """
     import torch
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import HumanOutputFormat, Logger, configure
 
     from training.rl import RLConfig, learn_and_export, make_ppo, warm_start_actor
 
@@ -834,8 +837,12 @@ def train_rl_shielded(
     if log_formats is None and out_dir is not None:
         log_formats = ["csv"]
     if log_formats:
-        folder = None if out_dir is None else str(Path(out_dir))
-        model.set_logger(configure(folder, list(log_formats)))
+        if out_dir is None and set(log_formats) - {"stdout"}:
+            raise ValueError(f"log_formats: {list(log_formats)} write files; pass out_dir")
+        if out_dir is None:  # stdout only: no folder (SB3's configure would make a temp one)
+            model.set_logger(Logger(None, [HumanOutputFormat(sys.stdout)]))
+        else:
+            model.set_logger(configure(str(Path(out_dir)), list(log_formats)))
     callback = callback if callback is not None else ShieldStatsCallback()
 
     def shield_summary() -> dict[str, Any]:

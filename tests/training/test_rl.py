@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
 import numpy as np
 import pytest
@@ -25,9 +26,13 @@ def _deterministic_unclipped(model, obs):
         return model.policy._predict(torch.as_tensor(obs), deterministic=True).numpy()
 
 
-def test_ppo_runs_and_exports_a_policy_that_loads(crossing, tmp_path):
+def test_ppo_runs_and_exports_a_policy_that_loads(crossing, tmp_path, monkeypatch):
+    temp = tmp_path / "temp"  # SB3's default logger would make an SB3-<date> folder here
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     cfg = RLConfig(total_timesteps=4096, n_envs=4, n_steps=128, progress=False)
     model, policies, summary = train_rl(crossing, cfg, tmp_path)
+    assert list(temp.glob("SB3-*")) == []
     assert model.num_timesteps >= 4096
     assert summary["recent_episode_length"] is not None
     saved = json.loads((tmp_path / "summary.json").read_text())
