@@ -60,6 +60,12 @@ def run(batch: int = 1000, repeats: int = 7) -> list[dict]:
         y = rng.uniform(system.x_low, system.x_high, size=(batch, n, 4))
         batched = _median_seconds(lambda chk=chk, y=y: chk.check(y), repeats)
         single = _median_seconds(lambda chk=chk, y=y: chk.check(y[0]), repeats * 5)
+        mid = 0.5 * (system.x_low + system.x_high)
+        y_in = np.ascontiguousarray(mid + 0.1 * (y[0] - mid))  # inside X: every pair is tested
+        assert not chk.check_one(y_in)[1]
+        hot = _median_seconds(
+            lambda chk=chk, y=y_in: [chk.check_one(y) for _ in range(100)], repeats
+        )
         n_lp = max(1, 400 // n_pairs)
         highs = _median_seconds(
             lambda chk=chk, y=y, n_lp=n_lp: chk.check(y[:n_lp], backend="highs"), 3
@@ -71,6 +77,7 @@ def run(batch: int = 1000, repeats: int = 7) -> list[dict]:
                 "exact_batched_us_per_pair": 1e6 * batched / (batch * n_pairs),
                 "exact_us_per_step": 1e6 * single,
                 "exact_us_per_pair_single_step": 1e6 * single / n_pairs,
+                "check_one_us_per_step": 1e6 * hot / 100,
                 "highs_us_per_pair": 1e6 * highs / (n_lp * n_pairs),
                 "batch": batch,
             }
@@ -106,51 +113,77 @@ def synthetic_certificate(n_agents: int, folder: str, directions: int = 40) -> s
     return out
 
 
-def _env_steps_per_second(env, n_steps: int, learner: str, seed: int = 0) -> float:
-    rng = np.random.default_rng(seed)
-    scale = 1.0 if learner == "random" else 0.0  # "hold": u = 0, the shield's accept path
-    actions = [
-        {a: scale * rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(64)
-    ]
-    env.reset(seed=seed)
-    start = time.perf_counter()
-    for k in range(n_steps):
-        if not env.agents:
-            env.reset()
-        env.step(actions[k % 64])
-    return n_steps / (time.perf_counter() - start)
+class _Runner:
+    """One env and its learner's proposals, stepped in blocks (resetting when an episode ends)."""
+
+    def __init__(self, env, learner: str, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        scale = 1.0 if learner == "random" else 0.0  # "hold": u = 0, the shield's accept path
+        self.env = env
+        self.actions = [
+            {a: scale * rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(64)
+        ]
+        self.k = 0
+        self.seconds = 0.0
+        env.reset(seed=seed)
+
+    def run(self, n_steps: int) -> float:
+        env, actions, first = self.env, self.actions, self.k
+        start = time.perf_counter()
+        for k in range(first, first + n_steps):
+            if not env.agents:
+                env.reset()
+            env.step(actions[k % 64])
+        seconds = time.perf_counter() - start
+        self.k = first + n_steps
+        self.seconds += seconds
+        return seconds
 
 
-def run_shielded(n_agents: int = 10, n_steps: int = 3000, repeats: int = 5) -> dict:
-    """Steps/s of the plain env and of the ShieldWrapper (flag, shield), interleaved repeats.
+def run_shielded(
+    n_agents: int = 10, n_steps: int = 3000, repeats: int = 5, block: int = 100
+) -> dict:
+    """Steps/s of the plain env and of the ShieldWrapper (flag, shield), side by side.
 
     Two learners: ``hold`` (zero controls: the shield accepts every proposal after one
     prediction) and ``random`` (uniform controls: most proposals are refused and replaced).
+    The four envs take turns in blocks of ``block`` steps (the order rotating), so that all of
+    them see the same machine: on a noisy machine the plain env alone varies by 2x from one
+    second to the next. Each repeat runs ``n_steps`` steps of every env and gives one ratio per
+    mode (its seconds over the plain env's); the figures are medians over the repeats.
     """
     runs = ("plain", "flag", "shield-hold", "shield-random")
     rates: dict[str, list[float]] = {k: [] for k in runs}
+    ratios: dict[str, list[float]] = {k: [] for k in runs}
     with tempfile.TemporaryDirectory() as folder:
         cert = synthetic_certificate(n_agents, folder)
 
         def make():
             return rebar_env.parallel_env("circle-swap", n_agents=n_agents)
 
+        runners = {
+            "plain": _Runner(make(), "random"),
+            "flag": _Runner(ShieldWrapper(make(), cert), "random"),
+            "shield-hold": _Runner(ShieldWrapper(make(), cert, mode="shield"), "hold"),
+            "shield-random": _Runner(ShieldWrapper(make(), cert, mode="shield"), "random"),
+        }
+        for runner in runners.values():
+            runner.run(block)  # warm up (compiled kernels, caches)
+        order = list(runs)
         for _ in range(repeats):
-            rates["plain"].append(_env_steps_per_second(make(), n_steps, "random"))
-            rates["flag"].append(
-                _env_steps_per_second(ShieldWrapper(make(), cert), n_steps, "random")
-            )
-            for learner in ("hold", "random"):
-                rates[f"shield-{learner}"].append(
-                    _env_steps_per_second(
-                        ShieldWrapper(make(), cert, mode="shield"), n_steps, learner
-                    )
-                )
-    med = {k: statistics.median(v) for k, v in rates.items()}
-    out: dict = {"n_agents": n_agents}
+            seconds = dict.fromkeys(runs, 0.0)
+            blocks = max(1, n_steps // block)
+            for b in range(blocks):
+                for k in order[b % 4 :] + order[: b % 4]:
+                    seconds[k] += runners[k].run(block)
+            for k in runs:
+                rates[k].append(blocks * block / seconds[k])
+                ratios[k].append(seconds["plain"] / seconds[k])
+    out: dict = {"n_agents": n_agents, "block": block, "repeats": repeats}
     for k in runs:
-        out[f"{k}_steps_per_s"] = med[k]
-        out[f"{k}_ratio"] = med[k] / med["plain"]
+        out[f"{k}_steps_per_s"] = statistics.median(rates[k])
+        out[f"{k}_ratio"] = statistics.median(ratios[k])
+        out[f"{k}_ratio_range"] = [min(ratios[k]), max(ratios[k])]
     return out
 
 
@@ -160,17 +193,26 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1000)
     args = parser.parse_args()
     rows = run(batch=args.batch)
-    print(f"{'N':>4} {'pairs':>6} {'exact batched':>15} {'exact/step':>12} {'HiGHS/pair':>12}")
+    print(
+        f"{'N':>4} {'pairs':>6} {'exact batched':>15} {'exact/step':>12} {'check_one':>11} "
+        f"{'HiGHS/pair':>12}"
+    )
     for r in rows:
         print(
             f"{r['n_agents']:>4} {r['pairs']:>6} {r['exact_batched_us_per_pair']:>12.3f} us "
-            f"{r['exact_us_per_step']:>9.1f} us {r['highs_us_per_pair']:>9.1f} us"
+            f"{r['exact_us_per_step']:>9.1f} us {r['check_one_us_per_step']:>8.1f} us "
+            f"{r['highs_us_per_pair']:>9.1f} us"
         )
+    print("(exact/step: check() of one state; check_one: the shield's compiled per-step check)")
     print("paper (Gurobi LP): 1400 us per pair")
     shielded = run_shielded()
     print(f"N={shielded['n_agents']} env steps/s (ratio to the plain env):")
     for k in ("plain", "flag", "shield-hold", "shield-random"):
-        print(f"  {k:14s} {shielded[f'{k}_steps_per_s']:8.0f}  {shielded[f'{k}_ratio']:.2f}")
+        lo, hi = shielded[f"{k}_ratio_range"]
+        print(
+            f"  {k:14s} {shielded[f'{k}_steps_per_s']:8.0f}  {shielded[f'{k}_ratio']:.2f}"
+            f"  (repeats {lo:.2f}-{hi:.2f})"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"online": rows, "shielded_env": shielded}, f, indent=2)

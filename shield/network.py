@@ -170,8 +170,9 @@ def save_network(net: ReLUNetwork, path: str | os.PathLike) -> Path:
 class NetworkStack:
     """Several networks evaluated at once: ``(N, D)`` inputs (one per network) to ``(N, out)``.
 
-    Networks of one architecture are stacked into ``(N, out, in)`` arrays and run with one
-    batched product per layer; mixed architectures fall back to one call each.
+    Networks of one architecture are stacked into ``(N, in, out)`` arrays and run with one
+    compiled loop per layer (:func:`shield.kernels.stacked_layer`); mixed architectures fall
+    back to one call each.
 
     :param networks: the networks, e.g. one policy per agent.
     """
@@ -183,19 +184,27 @@ class NetworkStack:
         shapes = {tuple(w.shape for w in net.weights) for net in self.networks}
         self._stacked = len(shapes) == 1
         if self._stacked:
+            from shield.kernels import stacked_layer  # numba: imported when first used
+
+            self._layer = stacked_layer
             depth = len(self.networks[0].weights)
-            self._w = [np.stack([n.weights[k] for n in self.networks]) for k in range(depth)]
-            self._b = [np.stack([n.biases[k] for n in self.networks]) for k in range(depth)]
+            self._w_t = [
+                np.ascontiguousarray(np.stack([n.weights[k].T for n in self.networks]), np.float64)
+                for k in range(depth)
+            ]
+            self._b = [
+                np.ascontiguousarray(np.stack([n.biases[k] for n in self.networks]), np.float64)
+                for k in range(depth)
+            ]
 
     def __call__(self, inputs: ArrayLike) -> NDArray[np.float64]:
-        """Network ``k`` applied to ``inputs[k]``; ``inputs`` is ``(N, D)``."""
+        """Network ``k`` applied to ``inputs[k]``; ``inputs`` is ``(N, D)``, or ``(1, D)`` for one
+        input row shared by every network (stacked networks only)."""
         x = np.asarray(inputs, dtype=np.float64)
         if not self._stacked:
             return np.stack([net(x[k]) for k, net in enumerate(self.networks)])
-        last = len(self._w) - 1
-        h = x
-        for k, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
-            h = np.matmul(w, h[..., None])[..., 0] + b
-            if k < last:
-                np.maximum(h, 0.0, out=h)
+        last = len(self._w_t) - 1
+        h = np.ascontiguousarray(x)
+        for k, (w_t, b) in enumerate(zip(self._w_t, self._b, strict=True)):
+            h = self._layer(h, w_t, b, k < last)
         return h

@@ -13,7 +13,9 @@ Two backends give the same answer:
     A separating-axis test on arrays over all states, pairs and facets at once. Two convex
     polygons are disjoint iff one of their facet normals separates them; the normals are the RBPOA
     directions (tested against the box's support) and the box axes (tested against the RBPOA's
-    extents, precomputed once per pair).
+    extents, precomputed once per pair). The runtime shield's check of one state per step,
+    :meth:`OnlineChecker.check_one`, runs the same test in one compiled loop
+    (:mod:`shield.kernels`).
 ``highs``
     The LP itself, one reusable HiGHS model per pair and step (built once; only the column
     bounds change per query); infeasible means certified.
@@ -166,12 +168,16 @@ class OnlineChecker:
         self._threshold_pt = np.ascontiguousarray(
             np.transpose(self._facet_threshold, (1, 0, 2)).reshape(n_pairs_, -1)
         )
-        self._dirs_shared = _shared_directions(self._dirs_pt)
         self._threshold_cache: dict[bytes, NDArray[np.float64]] = {}
         lo, hi, strict = _domain_test(system)
         # one strict test for both kinds: a non-strict bound moves out by one float
-        self._open_lo = np.where(strict, lo, np.nextafter(lo, -np.inf))
-        self._open_hi = np.where(strict, hi, np.nextafter(hi, np.inf))
+        self._open_lo = np.ascontiguousarray(np.where(strict, lo, np.nextafter(lo, -np.inf)))
+        self._open_hi = np.ascontiguousarray(np.where(strict, hi, np.nextafter(hi, np.inf)))
+        self._pi64 = self._pi.astype(np.int64)  # the kernels' index type
+        from shield.kernels import check_state  # numba: imported (and compiled) when first used
+
+        self._check_state = check_state
+        self._pj64 = self._pj.astype(np.int64)
         self._highs: dict[tuple[int, int], object] = {}
 
     # -- public -------------------------------------------------------------------------------
@@ -216,17 +222,19 @@ class OnlineChecker:
         self, x: NDArray[np.float64], *, steps: int = 1, assume_in_domain: bool = False
     ) -> tuple[NDArray[np.bool_], bool]:
         """The exact check of one measured joint state ``x`` of shape ``(N, 4)``, without the
-        validation and bookkeeping of :meth:`check` (the runtime shield's hot path).
+        validation and bookkeeping of :meth:`check` (the runtime shield's hot path: one
+        compiled loop, :func:`shield.kernels.check_state`).
+
+        :param x: C-contiguous float64.
 
         :return: ``(certified (P,), outside_domain)``.
         """
-        if not assume_in_domain and not bool(((x > self._open_lo) & (x < self._open_hi)).all()):
-            return np.zeros(len(self.pairs), dtype=bool), True  # nothing to test outside X
-        center = self._pair_diff @ x[:, POSITION]  # (P, 2): p_j - p_i, exactly
-        missed = _separated_one(
-            center, self._dirs_pt, self._dirs_shared, self._threshold_pt, self.n_steps, steps
-        )
-        return missed, False
+        certified = np.empty(len(self.pairs), dtype=bool)
+        outside = self._check_state(
+            x, self._open_lo, self._open_hi, self._pi64, self._pj64, self._dirs_pt,
+            self._threshold_pt, steps, self._offs.shape[2], assume_in_domain, certified,
+        )  # fmt: skip
+        return certified, outside
 
     def check_polytope(self, pair: int, A: ArrayLike, b: ArrayLike, *, steps: int = 1) -> bool:
         """Whether the polytope ``A Delta <= b`` (an estimator's uncertainty set for the relative
@@ -370,45 +378,32 @@ class BoxTester:
 
     def __init__(self, dirs: NDArray[np.float64], threshold: NDArray[np.float64], steps: int):
         self.dirs, self.threshold, self.steps = dirs, threshold, steps
-        self.shared = _shared_directions(dirs)
         self.n_pairs = dirs.shape[0]
-        # For one centre with shared directions: drop the facets whose threshold is -inf for
-        # every pair (the padding of a step with fewer facets; ``dot < -inf`` never holds, so
-        # they never separate) and reduce each step's facets by one ``reduceat``.
-        per_step = threshold.reshape(self.n_pairs, steps, -1)
-        keep = (per_step != -np.inf).any(axis=0)
-        keep[:, 0] = True  # every step keeps a facet, so no reduceat segment is empty
-        columns = np.flatnonzero(keep.reshape(-1))
-        self._starts = np.concatenate([[0], np.cumsum(keep.sum(axis=1))[:-1]]).astype(np.intp)
-        self._shared_kept = (
-            None if self.shared is None else np.ascontiguousarray(self.shared[:, columns])
-        )
-        self._threshold_kept = np.ascontiguousarray(threshold[:, columns])
+        self.n_facets = dirs.shape[2] // steps
+        from shield.kernels import pairs_separated
+
+        self._pairs_separated = pairs_separated
 
     def __call__(self, center: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """``(B, P)`` hits for centres ``(B, P, 2)``, or ``(P,)`` for one ``(P, 2)``."""
+        """``(B, P)`` hits for centres ``(B, P, 2)``, or ``(P,)`` for one ``(P, 2)`` (compiled:
+        :func:`shield.kernels.pairs_separated`)."""
         if center.ndim == 2:
-            return ~self._separated(center)
+            separated = np.empty(self.n_pairs, dtype=bool)
+            self._separated(center, separated)
+            return ~separated
         dots = np.matmul(center[:, :, None, :], self.dirs)[:, :, 0]  # (B, P, steps * K)
         separated = (dots < self.threshold).reshape(center.shape[0], self.n_pairs, self.steps, -1)
         return ~separated.any(-1).all(-1)
 
     def clear(self, center: NDArray[np.float64]) -> bool:
         """``not self(center).any()`` for one ``center (P, 2)``: no pair's box meets its sets."""
-        return bool(np.logical_and.reduce(self._separated(center, per_pair=False), axis=None))
+        return self._separated(center, np.empty(self.n_pairs, dtype=bool))
 
-    def _separated(self, center: NDArray[np.float64], per_pair: bool = True) -> NDArray[np.bool_]:
-        if self._shared_kept is not None:
-            separated = center @ self._shared_kept < self._threshold_kept
-            per_step = np.logical_or.reduceat(separated, self._starts, axis=1)  # (P, steps)
-            return np.logical_and.reduce(per_step, axis=1) if per_pair else per_step
-        if per_pair:
-            return _separated_one(center, self.dirs, self.shared, self.threshold, self.steps,
-                                  self.steps)  # fmt: skip
-        # (P, steps): a facet separates the box at each step; the caller reduces over all
-        dots = np.matmul(center[:, None, :], self.dirs)[:, 0]
-        separated = (dots < self.threshold).reshape(self.n_pairs, self.steps, -1)
-        return np.logical_or.reduce(separated, axis=2)
+    def _separated(self, center: NDArray[np.float64], out: NDArray[np.bool_]) -> bool:
+        center = np.ascontiguousarray(center, dtype=np.float64)
+        return self._pairs_separated(
+            center, self.dirs, self.threshold, self.steps, self.n_facets, out
+        )
 
 
 def _pair_difference(pi: NDArray, pj: NDArray, n_agents: int) -> NDArray[np.float64]:
@@ -420,39 +415,6 @@ def _pair_difference(pi: NDArray, pj: NDArray, n_agents: int) -> NDArray[np.floa
     diff[rows, pj] = 1.0
     diff[rows, pi] = -1.0
     return diff
-
-
-def _shared_directions(dirs: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    """``dirs[0]`` when every pair has the same facet directions ``(P, 2, C)`` (the usual
-    certificate: one direction set for all pairs), so one ``(P, 2) @ (2, C)`` product serves."""
-    if dirs.shape[0] and np.array_equal(dirs, np.broadcast_to(dirs[0], dirs.shape)):
-        return np.ascontiguousarray(dirs[0])
-    return None
-
-
-def _separated_one(
-    center: NDArray[np.float64],
-    dirs: NDArray[np.float64],
-    shared: NDArray[np.float64] | None,
-    threshold: NDArray[np.float64],
-    n_steps: int,
-    steps: int,
-) -> NDArray[np.bool_]:
-    """Per pair, whether each of the first ``steps`` steps has a separating facet for the box
-    around ``center (P, 2)``: facet ``k`` separates when ``c_k . center < threshold_k``.
-
-    :param dirs: ``(P, 2, n_steps * K)`` facet normals; ``shared`` the same for every pair.
-    :param threshold: ``(P, n_steps * K)``.
-    """
-    if shared is not None:
-        dots = center @ shared  # (P, n_steps * K)
-    else:
-        dots = np.matmul(center[:, None, :], dirs)[:, 0]
-    separated = dots < threshold
-    if n_steps == 1:
-        return np.logical_or.reduce(separated, axis=1)
-    per_step = separated.reshape(center.shape[0], n_steps, -1)[:, :steps]
-    return np.logical_and.reduce(np.logical_or.reduce(per_step, axis=2), axis=1)
 
 
 def pair_sets_from_certificate(certificate: Any) -> list[PairSets]:

@@ -171,6 +171,23 @@ class ShieldWrapper(BaseParallelWrapper):
         self._u_low, self._u_high = system.u_low, system.u_high
         self._domain_sign = np.array([-1.0, 1.0])[:, None, None]  # (2, 1, 1)
         self._domain_bound = np.stack([-system.x_low, system.x_high])  # (2, N, 4)
+        # the accept path's compiled kernel (shield.kernels.proposal_clear): C-contiguous arrays
+        from shield.kernels import proposal_clear
+
+        self._proposal_clear = proposal_clear
+        f64 = np.ascontiguousarray
+        n = system.n_agents
+        self._clear_args = (
+            f64(system.A, dtype=np.float64), f64(system.B, dtype=np.float64),
+            f64(system.c, dtype=np.float64),
+            f64(np.broadcast_to(system.u_low, (n, 2)), dtype=np.float64),
+            f64(np.broadcast_to(system.u_high, (n, 2)), dtype=np.float64),
+            f64(self._next_state_radius, dtype=np.float64),
+            f64(-system.x_low, dtype=np.float64), f64(system.x_high, dtype=np.float64),
+            self._pi.astype(np.int64), self._pj.astype(np.int64),
+            self._predict_hits.dirs, self._predict_hits.threshold,
+            self._predict_hits.steps, self._predict_hits.n_facets,
+        )  # fmt: skip
         self._totals: dict[str, float] = {}
         self._certified: NDArray[np.bool_] | None = None  # per pair, for the current state
         self._outside = False
@@ -349,21 +366,20 @@ class ShieldWrapper(BaseParallelWrapper):
         nothing offends, returns at once without the backup policies. Otherwise
         :meth:`_switch` grows the switched set from that first pass.
         """
-        u = np.minimum(proposed, self._u_high)  # == system.clip_control, once
-        np.maximum(u, self._u_low, out=u)
         if self._outside:
             # The measurement no longer bounds the true state: nothing can be predicted.
             n = self._system.n_agents
             return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
         y = self._measurement()
-        nxt = self._next_state(y, u, clipped=True)
-        center = self._pair_centers(nxt)
-        # a learner's action that would take its agent out of X is refused too: the
-        # certificate (and the prediction at the next step) only hold inside X
-        if self._predict_hits.clear(center) and self._all_in_domain(nxt):
+        u, nxt = np.empty_like(proposed), np.empty_like(y)
+        # u = clip(proposed, U) (== system.clip_control), nxt = A y + B u + c, and whether every
+        # pair's predicted box misses its sets and every agent's next-state box stays in X (a
+        # learner's action that would leave X is refused too: the certificate and the next
+        # step's prediction only hold inside X), in one compiled loop
+        if self._proposal_clear(proposed, y, *self._clear_args, u, nxt):
             self._next_in_domain = True
             return u, self._no_switch, None
-        unsafe = self._predict_hits(center)
+        unsafe = self._predict_hits(self._pair_centers(nxt))
         in_domain = self._predicted_in_domain(y, u, nxt)
         return self._switch(y, u, unsafe, in_domain)
 

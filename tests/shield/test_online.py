@@ -240,8 +240,8 @@ def test_box_tester_single_state_and_clear_match_the_batched_test():
 
 
 def test_box_tester_with_padded_and_empty_steps_matches_the_batched_test():
-    """Shared directions with fewer facets in one step (its padding is dropped from the
-    single-state product) and an empty step: one state and ``clear`` give the batched answer."""
+    """Fewer facets in one step (its padding of ``-inf`` thresholds never separates) and an empty
+    step: the compiled single-state test and ``clear`` give the batched answer."""
     system = make_scenario("circle-swap", n_agents=5).system
     rng = np.random.default_rng(14)
     few, many = unit_directions(4), unit_directions(20)
@@ -257,7 +257,6 @@ def test_box_tester_with_padded_and_empty_steps_matches_the_batched_test():
         center[::3] *= 3.0
         for steps in (1, 2):
             tester = chk.box_tester(radius, steps=steps)
-            assert tester.shared is not None
             batched = tester(center)
             assert np.array_equal(batched, chk.intersects_box(center, radius, steps=steps))
             for b in range(len(center)):
