@@ -6,7 +6,8 @@ Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interva
 :mod:`shield.certificate` (the certificate file), :mod:`shield.parallel` (ReBAR-MA: all pairs
 in parallel, resume, cache), :mod:`shield.rbpua` (sampled under-approximations)
 and :mod:`shield.plot` (figures); the online check (:mod:`shield.online`) and the runtime
-shield (:mod:`shield.wrapper`).
+shield (:mod:`shield.wrapper`), whose per-step hot path is compiled (:mod:`shield.kernels`,
+numba; imported when a checker or wrapper is first built).
 """
 
 from shield.certificate import (
