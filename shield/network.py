@@ -203,6 +203,10 @@ class NetworkStack:
         x = np.asarray(inputs, dtype=np.float64)
         if not self._stacked:
             return np.stack([net(x[k]) for k, net in enumerate(self.networks)])
+        n_nets, n_in = self._w_t[0].shape[:2]
+        if x.ndim != 2 or x.shape[1] != n_in or x.shape[0] not in (1, n_nets):
+            # the compiled layers do not check their indices
+            raise ValueError(f"inputs: expected ({n_nets}, {n_in}) or (1, {n_in}), got {x.shape}")
         last = len(self._w_t) - 1
         h = np.ascontiguousarray(x)
         for k, (w_t, b) in enumerate(zip(self._w_t, self._b, strict=True)):

@@ -226,9 +226,15 @@ class OnlineChecker:
         compiled loop, :func:`shield.kernels.check_state`).
 
         :param x: C-contiguous float64.
-
         :return: ``(certified (P,), outside_domain)``.
+        :raises ValueError: ``x`` is not ``(N, 4)`` or ``steps`` not in ``1..n_steps`` (the
+            compiled loop does not check its indices).
         """
+        if x.shape != self._open_lo.shape or not 1 <= steps <= self.n_steps:
+            raise ValueError(
+                f"check_one: x must be {self._open_lo.shape} (got {x.shape}) and steps in "
+                f"1..{self.n_steps} (got {steps})"
+            )
         certified = np.empty(len(self.pairs), dtype=bool)
         outside = self._check_state(
             x, self._open_lo, self._open_hi, self._pi64, self._pj64, self._dirs_pt,
@@ -401,6 +407,8 @@ class BoxTester:
 
     def _separated(self, center: NDArray[np.float64], out: NDArray[np.bool_]) -> bool:
         center = np.ascontiguousarray(center, dtype=np.float64)
+        if center.shape != (self.n_pairs, 2):  # the compiled loop does not check its indices
+            raise ValueError(f"center: expected ({self.n_pairs}, 2), got {center.shape}")
         return self._pairs_separated(
             center, self.dirs, self.threshold, self.steps, self.n_facets, out
         )

@@ -38,3 +38,11 @@ def test_mixed_architectures_fall_back_to_one_call_each():
     assert not stack._stacked
     x = rng.normal(size=(2, 6))
     assert np.array_equal(stack(x), np.stack([nets[0](x[0]), nets[1](x[1])]))
+
+
+def test_stack_refuses_inputs_of_the_wrong_shape():
+    rng = np.random.default_rng(4)
+    stack = NetworkStack([_random_net(rng, (6, 4, 2)) for _ in range(3)])
+    for shape in [(3, 5), (2, 6), (6,), (3, 6, 1)]:
+        with pytest.raises(ValueError, match="inputs"):
+            stack(np.zeros(shape))

@@ -211,6 +211,15 @@ def test_check_one_matches_check():
             certified, outside = chk.check_one(y[b], steps=steps)
             assert np.array_equal(certified, batch.certified[b])
             assert outside == bool(batch.outside_domain[b].any())
+    # the compiled loop does not check indices: bad shapes and horizons are refused before it
+    for bad_steps in (0, 4):
+        with pytest.raises(ValueError, match="steps"):
+            chk.check_one(y[0], steps=bad_steps)
+    with pytest.raises(ValueError, match="x must be"):
+        chk.check_one(np.ascontiguousarray(y[0][:4]))
+    tester = chk.box_tester(np.full((len(system.pairs), 2), 0.1))
+    with pytest.raises(ValueError, match="center"):
+        tester.clear(np.zeros((len(system.pairs) - 1, 2)))
 
 
 def test_box_tester_single_state_and_clear_match_the_batched_test():
