@@ -124,7 +124,6 @@ class OnlineChecker:
         self.n_steps = steps.pop()
         self._pi = np.array([p[0] for p in self.pairs])
         self._pj = np.array([p[1] for p in self.pairs])
-        self._pair_diff = _pair_difference(self._pi, self._pj, system.n_agents)
         self._pair_sets = list(pair_sets)
         k_max = max(len(d) for p in pair_sets for d in p.directions)
         n_pairs = len(pair_sets)
@@ -174,10 +173,10 @@ class OnlineChecker:
         self._open_lo = np.ascontiguousarray(np.where(strict, lo, np.nextafter(lo, -np.inf)))
         self._open_hi = np.ascontiguousarray(np.where(strict, hi, np.nextafter(hi, np.inf)))
         self._pi64 = self._pi.astype(np.int64)  # the kernels' index type
+        self._pj64 = self._pj.astype(np.int64)
         from shield.kernels import check_state  # numba: imported (and compiled) when first used
 
         self._check_state = check_state
-        self._pj64 = self._pj.astype(np.int64)
         self._highs: dict[tuple[int, int], object] = {}
 
     # -- public -------------------------------------------------------------------------------
@@ -222,7 +221,7 @@ class OnlineChecker:
         self, x: NDArray[np.float64], *, steps: int = 1, assume_in_domain: bool = False
     ) -> tuple[NDArray[np.bool_], bool]:
         """The exact check of one measured joint state ``x`` of shape ``(N, 4)``, without the
-        validation and bookkeeping of :meth:`check` (the runtime shield's hot path: one
+        conversions and bookkeeping of :meth:`check` (the runtime shield's hot path: one
         compiled loop, :func:`shield.kernels.check_state`).
 
         :param x: C-contiguous float64.
