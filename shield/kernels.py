@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from numba import njit
 
-__all__ = ["check_state", "pairs_separated", "proposal_clear", "stacked_layer"]
+__all__ = ["check_state", "pairs_separated", "proposal_clear", "stacked_forward"]
 
 
 @njit(cache=True, nogil=True)
@@ -117,11 +117,8 @@ def proposal_clear(
 
 
 @njit(cache=True, nogil=True)
-def stacked_layer(h, w_t, b, relu):
-    """One dense layer of ``N`` stacked networks: ``out[n] = b[n] + h[n] @ w_t[n]`` (ReLU'd when
-    ``relu``), with ``w_t (N, in, out)`` the transposed weights; ``h`` is ``(N, in)``, or
-    ``(1, in)`` for one input shared by every network. Sums run over the inputs in order, the
-    inner loop over the outputs (independent, so it vectorises without reassociation)."""
+def _stacked_layer(h, w_t, b, relu):
+    """One dense layer of the stack (see :func:`stacked_forward`)."""
     n_nets, n_in, n_out = w_t.shape
     out = b.copy()
     shared = h.shape[0] == 1
@@ -137,3 +134,17 @@ def stacked_layer(h, w_t, b, relu):
                 if out[n, o] < 0.0:
                     out[n, o] = 0.0
     return out
+
+
+@njit(cache=True, nogil=True)
+def stacked_forward(x, w_ts, bs):
+    """``N`` stacked ReLU networks of one architecture: layer ``k`` is ``h @ w_ts[k][n] +
+    bs[k][n]`` for network ``n``, ReLU'd except the last. ``w_ts`` holds the transposed weights
+    ``(N, in, out)`` per layer, ``bs`` the biases ``(N, out)``; ``x`` is ``(N, in)``, or
+    ``(1, in)`` for one input shared by every network. Sums run over the inputs in order, the
+    inner loop over the outputs (independent, so it vectorises without reassociation)."""
+    h = x
+    depth = len(w_ts)
+    for k in range(depth):
+        h = _stacked_layer(h, w_ts[k], bs[k], k < depth - 1)
+    return h

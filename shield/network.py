@@ -171,8 +171,8 @@ class NetworkStack:
     """Several networks evaluated at once: ``(N, D)`` inputs (one per network) to ``(N, out)``.
 
     Networks of one architecture are stacked into ``(N, in, out)`` arrays and run with one
-    compiled loop per layer (:func:`shield.kernels.stacked_layer`); mixed architectures fall
-    back to one call each.
+    compiled loop (:func:`shield.kernels.stacked_forward`); mixed architectures fall back to one
+    call each.
 
     :param networks: the networks, e.g. one policy per agent.
     """
@@ -184,18 +184,18 @@ class NetworkStack:
         shapes = {tuple(w.shape for w in net.weights) for net in self.networks}
         self._stacked = len(shapes) == 1
         if self._stacked:
-            from shield.kernels import stacked_layer  # numba: imported when first used
+            from shield.kernels import stacked_forward  # numba: imported when first used
 
-            self._layer = stacked_layer
+            self._forward = stacked_forward
             depth = len(self.networks[0].weights)
-            self._w_t = [
+            self._w_t = tuple(
                 np.ascontiguousarray(np.stack([n.weights[k].T for n in self.networks]), np.float64)
                 for k in range(depth)
-            ]
-            self._b = [
+            )
+            self._b = tuple(
                 np.ascontiguousarray(np.stack([n.biases[k] for n in self.networks]), np.float64)
                 for k in range(depth)
-            ]
+            )
 
     def __call__(self, inputs: ArrayLike) -> NDArray[np.float64]:
         """Network ``k`` applied to ``inputs[k]``; ``inputs`` is ``(N, D)``, or ``(1, D)`` for one
@@ -207,8 +207,4 @@ class NetworkStack:
         if x.ndim != 2 or x.shape[1] != n_in or x.shape[0] not in (1, n_nets):
             # the compiled layers do not check their indices
             raise ValueError(f"inputs: expected ({n_nets}, {n_in}) or (1, {n_in}), got {x.shape}")
-        last = len(self._w_t) - 1
-        h = np.ascontiguousarray(x)
-        for k, (w_t, b) in enumerate(zip(self._w_t, self._b, strict=True)):
-            h = self._layer(h, w_t, b, k < last)
-        return h
+        return self._forward(np.ascontiguousarray(x), self._w_t, self._b)
