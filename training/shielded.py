@@ -813,6 +813,8 @@ def train_rl_shielded(
 
     from training.rl import RLConfig, learn_and_export, make_ppo, warm_start_actor
 
+    if out_dir is None and log_formats and set(log_formats) - {"stdout"}:  # before building
+        raise ValueError(f"log_formats: {list(log_formats)} write files; pass out_dir")
     config = config or RLConfig()
     torch.set_num_threads(1)
     certificate, backup, cert_path = resolve_certificate(certificate, scenario)
@@ -837,8 +839,6 @@ def train_rl_shielded(
     if log_formats is None and out_dir is not None:
         log_formats = ["csv"]
     if log_formats:
-        if out_dir is None and set(log_formats) - {"stdout"}:
-            raise ValueError(f"log_formats: {list(log_formats)} write files; pass out_dir")
         if out_dir is None:  # stdout only: no folder (SB3's configure would make a temp one)
             model.set_logger(Logger(None, [HumanOutputFormat(sys.stdout)]))
         else:

@@ -221,6 +221,12 @@ def test_vec_env_slots_truncation_and_proposed_actions(cert_path):
     assert not np.array_equal(infos[0]["terminal_observation"], obs[0])  # obs is after reset
 
 
+def test_train_rl_with_shield_refuses_log_files_without_a_folder(cert_path):
+    scenario = rebar_env.make_scenario(SCENARIO)
+    with pytest.raises(ValueError, match="log_formats.*out_dir"):
+        train_rl_shielded(scenario, cert_path, None, None, log_formats=["csv"])
+
+
 def test_train_rl_with_shield_logs_shield_keys(cert_path, tmp_path):
     from training.rl import RLConfig
 
