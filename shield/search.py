@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
+from shield.bounds import safe_lp_lower_bound
 from shield.milp import LayerBounds, PairModel, Region, new_highs
 from shield.network import ReLUNetwork
 
@@ -82,6 +83,20 @@ class DirectionSolver:
         self.pool_rel.append(x[cols[2:]] - x[cols[:2]])
         self.pool_x.append(np.asarray(x, dtype=np.float64))
 
+    def _lp_bound(self, c: NDArray[np.float64]) -> float:
+        """A rigorous bound on the LP just solved (a model without binaries), by weak duality from
+        HiGHS's row duals (:func:`shield.bounds.safe_lp_lower_bound`; HiGHS reports no MIP dual
+        bound for an LP, and its objective value is a primal value, not a bound)."""
+        a = self.model.arrays
+        cost = np.zeros(self.model.n_col)
+        cost[self.cols] = self.model.direction_cost(c)
+        duals = np.asarray(self.h.getSolution().row_dual, dtype=np.float64)
+        return max(
+            safe_lp_lower_bound(cost, a["ptr"], a["idx"], a["val"], a["row_lo"], a["row_hi"],
+                                a["col_lo"], a["col_hi"], sign * duals)  # fmt: skip
+            for sign in (1.0, -1.0)
+        )
+
     def solve(self, c: NDArray[np.float64]) -> DirectionOutcome:
         """Minimise ``c . (p_j - p_i)``; a feasible optimum joins the pool."""
         h, model = self.h, self.model
@@ -93,6 +108,9 @@ class DirectionSolver:
         h.run()
         ms = h.getModelStatus()
         info = h.getInfo()
+        bound = float(info.mip_dual_bound)
+        if model.n_binaries == 0:  # HiGHS solved an LP: it has no MIP dual bound
+            bound = self._lp_bound(c) if ms == _MS.kOptimal else -np.inf
         witness = None
         if ms == _MS.kInfeasible:
             status = "infeasible"
@@ -106,7 +124,7 @@ class DirectionSolver:
         else:
             status = "error:" + h.modelStatusToString(ms)
         return DirectionOutcome(
-            status, float(info.mip_dual_bound), time.perf_counter() - t0,
+            status, bound, time.perf_counter() - t0,
             int(info.mip_node_count), witness,
         )  # fmt: skip
 

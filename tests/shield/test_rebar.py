@@ -117,3 +117,25 @@ def test_multi_step_rbpoas_grow_and_hold(reference):
         assert np.all(polys[k].contains(pts, tol=1e-9))
     print("\nmulti-step areas:", [round(p.area, 3) for p in polys],
           "seconds:", round(res.seconds, 1))
+
+
+def test_pair_without_binaries_gets_its_lp_bound():
+    """Policies that ignore their input give a model without binaries, which HiGHS solves as an
+    LP (no MIP dual bound): the offsets must still be the exact support of the shifted box."""
+    from shield.network import ReLUNetwork
+
+    system = MultiAgentSystem.homogeneous(
+        2, single_integrator(), u_max=1.0, position_low=0.0, position_high=10.0,
+        velocity_max=1.0, eps=[0.5, 0.5, 0, 0],
+    )  # fmt: skip
+    n_in = system.joint_state_dim
+    u = [np.array([0.3, -0.2]), np.array([-0.5, 0.1])]
+    nets = [ReLUNetwork((np.zeros((3, n_in)), np.zeros((2, 3))), (np.ones(3), ua)) for ua in u]
+    D = unit_directions(8)
+    step = verify_pair(system, nets, 0, 1, D).steps[0]
+    assert step.binaries == 0
+    # Δ' = Δ + u_1 - u_0 must lie in the unit box: the set is that box shifted by u_0 - u_1
+    exact = ((system.collision.vertices + u[0] - u[1]) @ D.T).min(axis=0)
+    off = np.array(step.offsets, float)
+    assert np.all(off <= exact)
+    np.testing.assert_allclose(off, exact, atol=1e-5)
