@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "affine_bounds",
     "interval_bounds",
+    "offset_margin",
     "safe_lp_lower_bound",
     "widen",
     "BOUND_ABS_TOL",
@@ -30,6 +31,22 @@ BOUND_ABS_TOL = 1e-6
 """Absolute widening of every bound produced by an LP (covers the LP's feasibility tolerances)."""
 BOUND_REL_TOL = 1e-6
 """Relative widening of every bound produced by an LP."""
+
+
+def offset_margin(bound: float) -> float:
+    """The amount subtracted from a MIP dual bound before it is reported as an offset.
+
+    HiGHS accepts a point as feasible when every row is violated by at most the primal feasibility
+    tolerance (1e-7, and 1e-6 for the MIP feasibility tolerance on integrality), so the LP bounds
+    it proves hold for a slightly enlarged feasible set. Moving a feasible point of the true model
+    by ``t`` per row changes the objective ``c . (p_j - p_i)`` (``|c| = 1``) by at most about ``t``
+    times the largest coefficient norm of the rows that fix the positions (the dynamics rows have
+    coefficients of order 1-10 in our models). ``1e-6 (1 + |bound|)`` covers this with a factor of
+    ~10 to spare and stays three orders of magnitude below the 1e-3 the offsets are reported to.
+
+    :param bound: the dual bound.
+    """
+    return 1e-6 * (1.0 + abs(bound))
 
 
 def widen(

@@ -10,7 +10,8 @@ as the target in place of the collision set (the paper's recursion; step 0's tar
 collision set). A pair is *verified safe* (the paper's Lemma 1) when its one-step RBPOA lies inside
 the collision set.
 
-Soundness. Each offset is HiGHS's MIP *dual bound* (never the incumbent), lowered by
+Soundness. Each offset is HiGHS's MIP *dual bound* (never the incumbent), or the bound that two
+neighbouring directions' offsets imply (status ``"implied"``, :mod:`shield.search`), lowered by
 :func:`offset_margin`. A solve stopped by the time limit keeps its dual bound at that moment (sound,
 looser; status ``"time_limit"``); a dual bound of ``-inf`` is stored as ``None`` (no constraint in
 that direction: the set is unbounded and the pair is not verified). An infeasible MILP means the
@@ -30,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
+from shield.bounds import offset_margin
 from shield.cells import cell_offsets
 from shield.milp import (
     PairModel,
@@ -84,7 +86,8 @@ STATUS_OPTIMAL = "optimal"
 STATUS_TIME_LIMIT = "time_limit"
 STATUS_INFEASIBLE = "infeasible"
 STATUS_CELL_BOUND = "cell_bound"
-STATUSES = (STATUS_OPTIMAL, STATUS_TIME_LIMIT, STATUS_INFEASIBLE, STATUS_CELL_BOUND)
+STATUS_IMPLIED = "implied"
+STATUSES = (STATUS_OPTIMAL, STATUS_TIME_LIMIT, STATUS_INFEASIBLE, STATUS_CELL_BOUND, STATUS_IMPLIED)
 METHODS = ("milp", "cells")
 CELLS_DEFAULT_SECONDS = 60.0
 """Seconds per step of ``method="cells"`` when no ``time_limit`` is given."""
@@ -92,22 +95,6 @@ CELLS_DEFAULT_SECONDS = 60.0
 
 class VerificationError(RuntimeError):
     """HiGHS ended a MILP in a state that gives no sound answer (error, unknown, unbounded...)."""
-
-
-def offset_margin(bound: float) -> float:
-    """The amount subtracted from a MIP dual bound before it is reported as an offset.
-
-    HiGHS accepts a point as feasible when every row is violated by at most the primal feasibility
-    tolerance (1e-7, and 1e-6 for the MIP feasibility tolerance on integrality), so the LP bounds
-    it proves hold for a slightly enlarged feasible set. Moving a feasible point of the true model
-    by ``t`` per row changes the objective ``c . (p_j - p_i)`` (``|c| = 1``) by at most about ``t``
-    times the largest coefficient norm of the rows that fix the positions (the dynamics rows have
-    coefficients of order 1-10 in our models). ``1e-6 (1 + |bound|)`` covers this with a factor of
-    ~10 to spare and stays three orders of magnitude below the 1e-3 the offsets are reported to.
-
-    :param bound: the dual bound.
-    """
-    return 1e-6 * (1.0 + abs(bound))
 
 
 def polygon_from_offsets(directions: ArrayLike, offsets: Sequence[float | None]) -> Polygon | None:
@@ -147,8 +134,11 @@ class StepResult:
     :param directions: ``(K, 2)`` directions ``c_k``.
     :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
     :param empty: the backprojection set is empty (every MILP infeasible).
-    :param status: per direction: ``"optimal"``, ``"time_limit"``, ``"infeasible"`` or
-        ``"cell_bound"`` (``method="cells"``: a sound relaxation bound, not a MILP optimum).
+    :param status: per direction: ``"optimal"``, ``"time_limit"``, ``"infeasible"``,
+        ``"implied"`` (no MILP: the bound implied by the offsets of the two neighbouring
+        directions, within :data:`shield.search.IMPLIED_TOL` of a feasible point) or
+        ``"cell_bound"``
+        (``method="cells"``: a sound relaxation bound, not a MILP optimum).
     :param verified_safe: the RBPOA lies inside the collision set.
     :param binaries: binaries of the MILP (after OBBT); ``binaries_interval`` before OBBT.
     :param seconds: wall time per phase (``build``, ``obbt``, ``milp`` per direction;

@@ -4,16 +4,26 @@ Every direction of a step minimises ``c_k . (p_j - p_i)`` over the *same* feasib
 feasible point found for one direction is a feasible point of all of them. :class:`DirectionSolver`
 keeps a pool of every feasible point found so far and starts each MILP from the pool's best point
 for the new direction (``Highs.setSolution``); it only makes the search faster, the reported offset
-is still HiGHS's dual bound (minus :func:`shield.rebar.offset_margin`, applied by the caller).
+is still HiGHS's dual bound (minus :func:`shield.bounds.offset_margin`, applied by the caller).
 
-:func:`solve_directions` runs the directions one after another in this process (``workers=1``) or
-splits them into angularly contiguous chunks handed to ``workers`` processes (``spawn``), each with
-its own ``Highs`` (HiGHS's thread pool is per process; ``threads`` is never changed). Inside a
-daemonic process (e.g. a ``multiprocessing.Pool`` worker, which may not have children) it falls
-back to one process. ``spawn`` re-imports the caller's main module in each worker, so a script
-that uses ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard. The results are
-the same as in one process up to the MILP tolerances: every offset is a dual bound, whatever the
-starting point.
+**Implied directions.** The support function ``h(c) = min c . Δ`` of a set is concave and
+positively homogeneous: ``h(α a + β b) >= α h(a) + β h(b)`` for ``α, β >= 0``. So once the two
+directions ``a, b`` on either side of ``c_k`` are solved, ``α o_a + β o_b`` (their sound offsets)
+is a sound lower bound for ``c_k``. When a known feasible point is within :data:`IMPLIED_TOL` of
+that bound, the bound is the offset, within ``IMPLIED_TOL`` of the optimum, and no MILP is needed
+(status ``"implied"``). To give as many directions as possible both neighbours first, the
+directions are solved in three passes over the angular order: every fourth, then the ones halfway
+between those, then the rest (each pass's directions start as soon as their two neighbours are
+done, so no process waits for a whole pass).
+
+:func:`solve_directions` runs this schedule in this process (``workers=1``) or hands one direction
+at a time to ``workers`` processes (``spawn``), each with its own ``Highs`` (HiGHS's thread pool is
+per process; ``threads`` is never changed), and every MILP starts from the best point found by any
+of them. Inside a daemonic process (e.g. a ``multiprocessing.Pool`` worker, which may not have
+children) it falls back to one process. ``spawn`` re-imports the caller's main module in each
+worker, so a script that uses ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
+The results are the same as in one process up to the MILP tolerances and ``IMPLIED_TOL``: every
+offset is a dual bound or a combination of two, whatever the starting points.
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
-from shield.bounds import safe_lp_lower_bound
+from shield.bounds import offset_margin, safe_lp_lower_bound
 from shield.milp import LayerBounds, PairModel, Region, new_highs
 from shield.network import ReLUNetwork
 
@@ -43,11 +53,15 @@ _MS = highspy.HighsModelStatus
 class DirectionOutcome:
     """The raw outcome of one direction's MILP.
 
-    :param status: ``"optimal"``, ``"time_limit"``, ``"infeasible"`` or ``"error:<HiGHS status>"``.
-    :param dual_bound: HiGHS's MIP dual bound (``-inf`` if none).
+    :param status: ``"optimal"``, ``"time_limit"``, ``"infeasible"``, ``"implied"`` (see the module
+        docstring) or ``"error:<HiGHS status>"``.
+    :param dual_bound: HiGHS's MIP dual bound (``-inf`` if none); for an implied direction, the
+        bound implied by its two neighbours' offsets.
     :param seconds: wall time of the solve.
     :param nodes: branch-and-bound nodes.
     :param witness: the best state found ``(s, [y, ...])`` or ``None``.
+    :param solution: the best point found (all columns of the model), shared with the other
+        directions' MILPs; ``None`` if there is none (or for an implied direction).
     """
 
     status: str
@@ -55,6 +69,7 @@ class DirectionOutcome:
     seconds: float
     nodes: int
     witness: tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None
+    solution: NDArray[np.float64] | None = None
 
 
 class DirectionSolver:
@@ -71,17 +86,13 @@ class DirectionSolver:
         self.pool_rel: list[NDArray[np.float64]] = []  # p_j - p_i of each pool point
         self.pool_x: list[NDArray[np.float64]] = []  # the pool points (all columns)
 
-    def _best_start(self, c: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    def best_start(self, c: NDArray[np.float64]) -> tuple[float, NDArray[np.float64] | None]:
+        """The pool's smallest ``c . (p_j - p_i)`` and its point (``inf, None``: empty pool)."""
         if not self.pool_x:
-            return None
-        k = int(np.argmin(np.asarray(self.pool_rel) @ c))
-        return self.pool_x[k]
-
-    def add_start(self, x: NDArray[np.float64]) -> None:
-        """Add a feasible point (all columns of the model) to the pool."""
-        cols = self.cols
-        self.pool_rel.append(x[cols[2:]] - x[cols[:2]])
-        self.pool_x.append(np.asarray(x, dtype=np.float64))
+            return np.inf, None
+        values = np.asarray(self.pool_rel) @ c
+        k = int(np.argmin(values))
+        return float(values[k]), self.pool_x[k]
 
     def _lp_bound(self, c: NDArray[np.float64]) -> float:
         """A rigorous bound on the LP just solved (a model without binaries), by weak duality from
@@ -97,12 +108,23 @@ class DirectionSolver:
             for sign in (1.0, -1.0)
         )
 
+    def witness(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], list[NDArray]]:
+        """The true joint state ``(N, nx)`` and measurement(s) of the model point ``x``."""
+        n = self.model.system.n_agents
+        return x[self.model.s].reshape(n, -1), [x[y].reshape(n, -1) for y in self.model.y]
+
+    def add_start(self, x: NDArray[np.float64]) -> None:
+        """Add a feasible point (all columns of the model) to the pool."""
+        cols = self.cols
+        self.pool_rel.append(x[cols[2:]] - x[cols[:2]])
+        self.pool_x.append(np.asarray(x, dtype=np.float64))
+
     def solve(self, c: NDArray[np.float64]) -> DirectionOutcome:
         """Minimise ``c . (p_j - p_i)``; a feasible optimum joins the pool."""
         h, model = self.h, self.model
         t0 = time.perf_counter()
         h.changeColsCost(len(self.cols), self.cols, model.direction_cost(c))
-        start = self._best_start(c)
+        _, start = self.best_start(c)
         if start is not None:
             h.setSolution(len(start), np.arange(len(start), dtype=np.int32), start)
         h.run()
@@ -111,7 +133,7 @@ class DirectionSolver:
         bound = float(info.mip_dual_bound)
         if model.n_binaries == 0:  # HiGHS solved an LP: it has no MIP dual bound
             bound = self._lp_bound(c) if ms == _MS.kOptimal else -np.inf
-        witness = None
+        witness = x = None
         if ms == _MS.kInfeasible:
             status = "infeasible"
         elif ms in (_MS.kOptimal, _MS.kTimeLimit):
@@ -119,13 +141,12 @@ class DirectionSolver:
             if info.primal_solution_status == highspy.kSolutionStatusFeasible:
                 x = np.asarray(h.getSolution().col_value, dtype=np.float64)
                 self.add_start(x)
-                n = model.system.n_agents
-                witness = (x[model.s].reshape(n, -1), [x[y].reshape(n, -1) for y in model.y])
+                witness = self.witness(x)
         else:
             status = "error:" + h.modelStatusToString(ms)
         return DirectionOutcome(
             status, bound, time.perf_counter() - t0,
-            int(info.mip_node_count), witness,
+            int(info.mip_node_count), witness, x,
         )  # fmt: skip
 
 
@@ -153,13 +174,12 @@ class _Spec:
         return DirectionSolver(model, self.options)
 
 
-CHUNKS_PER_WORKER = 4
-"""Angular runs of directions handed out per worker process: more runs balance the load, fewer
-share more incumbents. Measured on the reference pairs with 2 workers (two repeats each): 2 runs
-per worker 19.3 s / 15.4 s (single / double integrator), 4 runs 17.1 s / 12.1 s, 8 runs
-15.4 s / 14.4 s. Re-measured with the cut-pool limit and no restarts (two repeats): 2 runs
-16.4-16.5 s / 8.7-8.9 s, 4 runs 16.4-17.3 s / 8.3-9.0 s, 8 runs 15.5-15.6 s / 8.9-9.6 s, all
-within the machine's noise, so 4 stays."""
+IMPLIED_TOL = 1e-4
+"""A direction is implied by its neighbours (no MILP) when a known feasible point is within this
+of the bound they imply (see the module docstring): its offset is then at most this below the
+optimum. On the reference pairs, 5 of the 40 directions of the single integrator and 6 of the
+double integrator are implied; side by side with the previous schedule on 2 workers, the pairs
+took 0.84-0.98x and 0.85-0.93x the time (``benchmarks/bench_verify.py``)."""
 
 _WORKER: dict[str, Any] = {}
 
@@ -168,26 +188,69 @@ def _worker_init(spec: _Spec) -> None:
     _WORKER["solver"] = spec.solver()
 
 
-def _worker_solve(
-    job: tuple[list[int], NDArray[np.float64], list[NDArray[np.float64]]],
-) -> list[tuple[int, DirectionOutcome]]:
-    ks, D, starts = job
+def _worker_solve(c: NDArray[np.float64], start: NDArray[np.float64] | None) -> DirectionOutcome:
     solver: DirectionSolver = _WORKER["solver"]
-    for x in starts:
-        solver.add_start(x)
-    out = []
-    for k in ks:
-        res = solver.solve(D[k])
-        out.append((k, res))
-        if res.status == "infeasible":
-            break  # the same feasible set for every direction: the caller decides
-    return out
+    if start is not None:
+        solver.add_start(start)
+    return solver.solve(c)
 
 
-def _chunks(D: NDArray[np.float64], n_chunks: int) -> list[list[int]]:
-    """Direction indices in angular order, cut into ``n_chunks`` contiguous runs."""
-    order = np.argsort(np.arctan2(D[:, 1], D[:, 0]), kind="stable")
-    return [list(map(int, part)) for part in np.array_split(order, n_chunks) if len(part)]
+def _angular_order(D: NDArray[np.float64]) -> list[int]:
+    """Direction indices sorted by angle."""
+    return [int(k) for k in np.argsort(np.arctan2(D[:, 1], D[:, 0]), kind="stable")]
+
+
+class _Schedule:
+    """The order of the directions and the test of an implied direction (module docstring).
+
+    :param D: ``(K, 2)`` directions.
+    :param tol: :data:`IMPLIED_TOL`, or ``None`` to solve every direction.
+    """
+
+    def __init__(self, D: NDArray[np.float64], tol: float | None) -> None:
+        self.D, self.tol = D, tol
+        order = _angular_order(D)
+        K = len(order)
+        phase = [0 if p % 4 == 0 else 1 if p % 2 == 0 else 2 for p in range(K)]
+        self.pending = [order[p] for ph in (0, 1, 2) for p in range(K) if phase[p] == ph]
+        self.brackets: dict[int, tuple[int, int, float, float]] = {}
+        for p in range(K):
+            step = 2 if phase[p] == 1 else 1
+            a, b = (p - step) % K, (p + step) % K
+            if phase[p] == 0 or K < 8 or max(phase[a], phase[b]) >= phase[p]:
+                continue
+            M = np.array([D[order[a]], D[order[b]]]).T
+            if abs(np.linalg.det(M)) < 1e-9 * np.abs(M).max() ** 2:
+                continue
+            alpha, beta = np.linalg.solve(M, D[order[p]])
+            if alpha >= 0.0 and beta >= 0.0:
+                self.brackets[order[p]] = (order[a], order[b], float(alpha), float(beta))
+        self.done: dict[int, DirectionOutcome] = {}
+
+    def take_ready(self) -> int | None:
+        """Remove and return the first pending direction whose neighbours are done."""
+        for n, k in enumerate(self.pending):
+            br = self.brackets.get(k)
+            if br is None or (br[0] in self.done and br[1] in self.done):
+                return self.pending.pop(n)
+        return None
+
+    def implied(self, k: int, best_value: float, witness: Any) -> DirectionOutcome | None:
+        """The implied outcome of direction ``k`` if the point of value ``best_value`` is within
+        ``tol`` of the bound its neighbours imply; ``None`` otherwise."""
+        br = self.brackets.get(k)
+        if self.tol is None or br is None:
+            return None
+        a, b, alpha, beta = br
+        oa, ob = self.done[a], self.done[b]
+        if any(o.status not in ("optimal", "time_limit", "implied") for o in (oa, ob)):
+            return None
+        bound = alpha * (oa.dual_bound - offset_margin(oa.dual_bound))
+        bound += beta * (ob.dual_bound - offset_margin(ob.dual_bound))
+        bound -= 1e-12 * (1.0 + abs(bound))  # rounding of alpha, beta and the sum
+        if not np.isfinite(bound) or best_value - bound > self.tol:
+            return None
+        return DirectionOutcome("implied", float(bound), 0.0, 0, witness)
 
 
 def solve_directions(
@@ -204,13 +267,16 @@ def solve_directions(
     region: Region | None = None,
     workers: int = 1,
     progress: Callable[[int], Any] | None = None,
+    implied_tol: float | None = IMPLIED_TOL,
     _released_noise_bug: bool = False,
 ) -> tuple[dict[int, DirectionOutcome], int]:
     """Solve the MILP of every direction (rows of ``D``) of one step.
 
-    :param workers: processes to use (``1``: this process, in angular order).
-    :return: the outcome per direction index (a direction may be missing only when an
-        infeasible outcome stopped its chunk) and the number of binaries of the model.
+    :param workers: processes to use (``1``: this process).
+    :param implied_tol: :data:`IMPLIED_TOL`; ``None`` solves the MILP of every direction.
+    :return: the outcome per direction index (directions are missing only after an infeasible
+        outcome, which stops the search: the feasible set is the same for every direction) and
+        the number of binaries of the model.
     """
     spec = _Spec(
         system, list(networks), i, j, target, bounds, region, next_state_in_domain,
@@ -219,26 +285,48 @@ def solve_directions(
     if mp.current_process().daemon:
         workers = 1
     workers = max(1, min(int(workers), len(D)))
-    solver = spec.solver()
-    out: dict[int, DirectionOutcome] = {}
-    if workers == 1:
-        for k in _chunks(D, 1)[0]:
-            res = solver.solve(D[k])
-            out[k] = res
-            if progress is not None:
-                progress(1)
-            if res.status == "infeasible":
-                break
-        return out, solver.model.n_binaries
-    # a few chunks per worker so the load balances; a worker's pool persists across its chunks
-    chunks = _chunks(D, min(len(D), CHUNKS_PER_WORKER * workers))
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(spec,)) as pool:  # fmt: skip
-        futures = [pool.submit(_worker_solve, (ks, D, [])) for ks in chunks]
-        for fut in futures:
-            for k, res in fut.result():
-                out[k] = res
-                if progress is not None:
-                    progress(1)
+    solver = spec.solver()  # solves in this process; with workers, it keeps the shared pool
+    schedule = _Schedule(D, implied_tol)
+    out = schedule.done
+    running: dict[Any, int] = {}
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init, initargs=(spec,))  # fmt: skip
+
+    def record(k: int, res: DirectionOutcome) -> None:
+        out[k] = res
+        if pool is not None and res.solution is not None:
+            solver.add_start(res.solution)
+        if progress is not None:
+            progress(1)
+
+    try:
+        stop = False
+        while not stop and (schedule.pending or running):
+            while not stop and len(running) < workers:
+                k = schedule.take_ready()
+                if k is None:
+                    break
+                value, start = solver.best_start(D[k])
+                witness = None if start is None else solver.witness(start)
+                implied = schedule.implied(k, value, witness)
+                if implied is not None:
+                    record(k, implied)
+                elif pool is None:
+                    record(k, solver.solve(D[k]))
+                    stop = out[k].status == "infeasible"
+                else:
+                    running[pool.submit(_worker_solve, D[k], start)] = k
+            if running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    k = running.pop(fut)
+                    record(k, fut.result())
+                    stop = stop or out[k].status == "infeasible"
+        for fut in list(running):  # after an infeasible outcome: let the others finish
+            record(running.pop(fut), fut.result())
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return out, solver.model.n_binaries

@@ -10,6 +10,7 @@ from rebar_env.geometry import Polygon
 from rebar_env.scenarios import make_scenario
 from shield.rbpua import area_ratio, sample_states
 from shield.rebar import verify_pair
+from shield.search import IMPLIED_TOL
 
 from .conftest import CASES, reference_case, reference_result
 from .test_encoding import torch_policy
@@ -51,9 +52,14 @@ def test_reproduces_reference_offsets(reference, case):
     system, nets, D, ref_min = reference_case(reference, case)
     res = reference_result(reference, case)
     step = res.steps[0]
-    assert not step.empty and all(st == "optimal" for st in step.status)
+    assert not step.empty and set(step.status) <= {"optimal", "implied"}
     off = np.array(step.offsets, dtype=float)
     err = off - ref_min
+    # directions implied by their neighbours (no MILP) lie at most IMPLIED_TOL below the optimum
+    implied = np.array([st == "implied" for st in step.status])
+    assert implied.sum() >= 2  # these sets have vertices that several directions share
+    assert np.all(err[implied] >= -IMPLIED_TOL - 1e-5)
+    assert np.all(np.abs(err[~implied]) <= 1e-5)
     print(f"\n{case}: max |offset - reference| = {np.max(np.abs(err)):.2e}, "
           f"max (offset - reference) = {np.max(err):.2e}, binaries {step.binaries_interval} -> "
           f"{step.binaries}, obbt {step.seconds_obbt:.2f} s, build {step.seconds_build:.3f} s, "

@@ -18,6 +18,7 @@ from shield.milp import (
 from shield.network import ReLUNetwork
 from shield.rbpua import rbpua_samples
 from shield.rebar import verify_pair
+from shield.search import IMPLIED_TOL, _Schedule, solve_directions
 
 from .test_encoding import _check_fixed_inputs, _random_nets
 
@@ -130,3 +131,57 @@ def test_relative_box_does_not_change_offsets():
         np.array(without.steps[0].offsets, float),
         atol=1e-5,
     )
+
+
+def _constant_nets(system, controls):
+    """Policies that ignore their input: ``u_a = controls[a]`` (no binaries: fast MILPs)."""
+    n_in = system.joint_state_dim
+    return [ReLUNetwork((np.zeros((3, n_in)), np.zeros((2, 3))), (np.ones(3), np.asarray(u, float)))
+            for u in controls]  # fmt: skip
+
+
+def test_schedule_gives_every_later_direction_both_neighbours_first():
+    D = unit_directions(40)[np.random.default_rng(0).permutation(40)]  # any row order
+    sched = _Schedule(D, IMPLIED_TOL)
+    assert sorted(sched.pending) == list(range(40))
+    assert len(sched.brackets) == 30  # all but every fourth direction
+    seen: set[int] = set()
+    for k in sched.pending:
+        if k in sched.brackets:
+            a, b, alpha, beta = sched.brackets[k]
+            assert a in seen and b in seen  # solved (or implied) before k
+            assert alpha > 0 and beta > 0
+            np.testing.assert_allclose(alpha * D[a] + beta * D[b], D[k], atol=1e-12)
+            angle = np.degrees(np.arccos(np.clip(D[a] @ D[b], -1, 1)))
+            assert angle == pytest.approx(18.0) or angle == pytest.approx(36.0)
+        seen.add(k)
+    assert _Schedule(unit_directions(6), IMPLIED_TOL).brackets == {}  # too few directions
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_implied_offsets_are_sound_and_within_the_tolerance(workers):
+    """A set whose support points are few vertices: most directions are implied by their
+    neighbours, and every implied offset lies in [exact - IMPLIED_TOL, exact]."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _constant_nets(system, [(0.3, -0.2), (-0.5, 0.1)])
+    target = (system.collision.H, system.collision.d)
+    region = full_region(system, 0, 1, target)
+    bounds = interval_pair_bounds(system, nets, 0, 1, region)
+    D = unit_directions(16)
+    kw = dict(next_state_in_domain=False, region=region)
+    exact, _ = solve_directions(system, nets, 0, 1, target, bounds, D, {}, implied_tol=None, **kw)
+    fast, _ = solve_directions(system, nets, 0, 1, target, bounds, D, {}, workers=workers, **kw)
+    assert all(exact[k].status == "optimal" for k in range(16))
+    implied = [k for k in range(16) if fast[k].status == "implied"]
+    assert len(implied) >= 4
+    for k in range(16):
+        if fast[k].status == "implied":
+            assert fast[k].nodes == 0 and fast[k].witness is not None
+            assert fast[k].dual_bound <= exact[k].dual_bound + 1e-9  # sound
+            assert fast[k].dual_bound >= exact[k].dual_bound - IMPLIED_TOL - 1e-5
+        else:
+            assert fast[k].dual_bound == pytest.approx(exact[k].dual_bound, abs=1e-6)
+    # the true set: Δ' = Δ + (u_1 - u_0) in the unit box, so h(c) = min over the shifted box
+    shifted = system.collision.vertices - np.array([-0.8, 0.3])
+    np.testing.assert_allclose([exact[k].dual_bound for k in range(16)],
+                               (shifted @ D.T).min(axis=0), atol=1e-6)  # fmt: skip
