@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rebar_env.geometry import Polygon
 from rebar_env.system import POSITION, MultiAgentSystem
 
 __all__ = [
@@ -247,8 +248,6 @@ class OnlineChecker:
 
         :raises ValueError: when the polytope is empty or unbounded.
         """
-        from rebar_env.geometry import Polygon
-
         poly = Polygon(np.asarray(A, dtype=float), np.asarray(b, dtype=float))
         verts = poly.vertices
         for s in range(steps):
@@ -496,17 +495,21 @@ def _build_lp(directions: NDArray, offsets: NDArray):
 
 
 def _support_lp(directions: NDArray, offsets: NDArray, normals: NDArray) -> NDArray[np.float64]:
-    """``min a . Delta`` over ``{c_k . Delta >= o_k}`` for each row ``a`` of ``normals``."""
-    import highspy
+    """``min a . Delta`` over the RBPOA ``{c_k . Delta >= o_k}`` for each row ``a`` of ``normals``,
+    from the polygon's vertices, lowered by ``1e-9 (1 + |value|)`` for their rounding.
 
-    h = _build_lp(np.asarray(directions, float), np.asarray(offsets, float))
-    out = np.empty(len(normals))
-    for n, a in enumerate(normals):
-        h.changeColsCost(2, np.array([0, 1], dtype=np.int32), np.asarray(a, dtype=float))
-        h.run()
-        status = h.getModelStatus()
-        if status == highspy.HighsModelStatus.kOptimal:
-            out[n] = h.getInfo().objective_function_value
-        else:
-            out[n] = -np.inf  # unbounded, or an empty RBPOA: no separation claimed from it
-    return out
+    An LP's objective value would be a primal value, which can lie above the minimum by its
+    optimality tolerance; a vertex enumeration of the (tens of) half-planes is exact up to
+    rounding and keeps every vertex within ``1e-9`` of the facets. ``-inf`` (no separation
+    claimed) when the RBPOA is unbounded, degenerate or has fewer than three finite offsets.
+    """
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 2)
+    o = np.asarray(offsets, dtype=np.float64).reshape(-1)
+    finite = np.isfinite(o)
+    normals = np.asarray(normals, dtype=np.float64)
+    try:
+        poly = Polygon(-d[finite], -o[finite])
+    except ValueError:
+        return np.full(len(normals), -np.inf)
+    mins = poly.support(normals)
+    return mins - 1e-9 * (1.0 + np.abs(mins))

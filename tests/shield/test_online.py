@@ -285,3 +285,23 @@ def test_pair_difference_product_is_exact():
     for scale in (1e-300, 1e-8, 1.0, 1e8, 1e300):
         pos = scale * rng.normal(size=(system.n_agents, 2))
         assert np.array_equal(diff @ pos, pos[pj] - pos[pi])
+
+
+def test_rbpoa_support_is_exact_and_never_above_the_minimum():
+    """The axis supports of an RBPOA come from its vertices: at most rounding below the true
+    minimum, never above it (an LP's objective can sit above it by its optimality tolerance)."""
+    from shield.online import _support_lp
+
+    rng = np.random.default_rng(3)
+    D = unit_directions(40)
+    normals = np.vstack([np.eye(2), -np.eye(2), rng.normal(size=(6, 2))])
+    for _ in range(20):
+        rbpoa = Polygon.from_vertices(rng.normal(scale=3.0, size=(12, 2)))
+        offsets = rbpoa.support(D)
+        # the polygon the offsets describe, and its true minima, from its exact vertices
+        truth = Polygon(-D, -offsets).support(normals)
+        got = _support_lp(D, offsets, normals)
+        assert np.all(got <= truth)
+        np.testing.assert_allclose(got, truth, atol=1e-7)
+    half = np.where(D[:, 0] > 0.1, np.inf, 1.0)  # no bound towards +x: unbounded
+    assert np.all(_support_lp(D, -half, normals) == -np.inf)
