@@ -290,6 +290,18 @@ class _NetCols:
     u_lo: NDArray[np.float64] | None = None  # bounds of the clipped control
     u_hi: NDArray[np.float64] | None = None
     binaries: int = 0
+    # per binary: the column of the value it switches on, the threshold, and the binary's column
+    switch_pre: list[int] = field(default_factory=list)
+    switch_offset: list[float] = field(default_factory=list)
+    switch_binary: list[int] = field(default_factory=list)
+
+    def add_switches(self, pre: NDArray, offset: NDArray, binaries: NDArray) -> None:
+        """Record the binaries of one ReLU block (``-1``: no binary) and count them."""
+        sel = np.nonzero(binaries >= 0)[0]
+        self.switch_pre += [int(c) for c in pre[sel]]
+        self.switch_offset += [float(o) for o in offset[sel]]
+        self.switch_binary += [int(c) for c in binaries[sel]]
+        self.binaries += len(sel)
 
 
 def _relu_block(
@@ -298,21 +310,23 @@ def _relu_block(
     offset: NDArray[np.float64],
     lo: NDArray[np.float64],
     hi: NDArray[np.float64],
-) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Encode ``r = relu(x[pre] - offset)`` for ``x[pre]`` in ``[lo, hi]``, vectorised.
 
     :return: ``kind`` per neuron (0: always 0; 1: always ``x - offset``; 2: a new column),
-        the column of each kind-2 neuron (``-1`` elsewhere), and the number of binaries.
+        the column of each kind-2 neuron and the column of its binary (``-1`` elsewhere).
     """
     a, c = lo - offset, hi - offset
     kind = np.where(c <= 0, 0, np.where(a >= 0, 1, 2))
     cols = np.full(len(pre), -1, dtype=np.int64)
+    binaries = np.full(len(pre), -1, dtype=np.int64)
     unstable = np.nonzero(kind == 2)[0]
     n = len(unstable)
     if n:
         r = b.cols(np.zeros(n), c[unstable])
         delta = b.cols(np.zeros(n), np.ones(n), integer=True)
         cols[unstable] = r
+        binaries[unstable] = delta
         eye = np.eye(n)
         p = pre[unstable]
         # r >= x - offset
@@ -321,7 +335,7 @@ def _relu_block(
         b.rows(np.full(n, -INF), -lo[unstable], (r, eye), (p, -eye), (delta, -np.diag(a[unstable])))
         # r <= c delta
         b.rows(np.full(n, -INF), np.zeros(n), (r, eye), (delta, -np.diag(c[unstable])))
-    return kind, cols, n
+    return kind, cols, binaries
 
 
 class PairModel:
@@ -434,8 +448,8 @@ class PairModel:
             b.rows(bias, bias, (z, np.eye(m)), (x_cols, -W[:, x_keep]))
             if k < last:
                 out.z.append(z)
-                kind, rcols, nbin = _relu_block(b, z, np.zeros(m), lo, hi)
-                out.binaries += nbin
+                kind, rcols, delta = _relu_block(b, z, np.zeros(m), lo, hi)
+                out.add_switches(z, np.zeros(m), delta)
                 keep = np.nonzero(kind != 0)[0]
                 x_cols = np.where(kind[keep] == 1, z[keep], rcols[keep])
                 x_keep = keep
@@ -443,9 +457,10 @@ class PairModel:
                 out.v = z
         # clip: u = lo + relu(v - lo) - relu(v - hi)
         lo, hi = bounds[last]
-        k1, c1, n1 = _relu_block(b, out.v, u_low, lo, hi)
-        k2, c2, n2 = _relu_block(b, out.v, u_high, lo, hi)
-        out.binaries += n1 + n2
+        k1, c1, d1 = _relu_block(b, out.v, u_low, lo, hi)
+        k2, c2, d2 = _relu_block(b, out.v, u_high, lo, hi)
+        out.add_switches(out.v, u_low, d1)
+        out.add_switches(out.v, u_high, d2)
         m = len(out.v)
         u_lo_b = np.clip(lo, u_low, u_high)
         u_hi_b = np.clip(hi, u_low, u_high)
@@ -500,6 +515,17 @@ class PairModel:
             raise RuntimeError(f"HiGHS refused the model of pair ({self.i}, {self.j}): {status}")
         self.h = h
         return h
+
+    def switches(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+        """Every binary as ``(value column, threshold, binary column)``: the binary is 1 exactly
+        when the value is at least the threshold (a hidden neuron's pre-activation and 0, or a raw
+        control and a bound of U). Fixing every binary leaves the LP of one linear piece."""
+        nets = [self.nets[a] for a in (self.i, self.j)]
+        return (
+            np.array([c for n in nets for c in n.switch_pre], dtype=np.int64),
+            np.array([o for n in nets for o in n.switch_offset], dtype=np.float64),
+            np.array([c for n in nets for c in n.switch_binary], dtype=np.int64),
+        )
 
     def objective_columns(self) -> NDArray[np.int64]:
         """Columns of ``p_i`` then ``p_j`` (true positions at time t): ``c . (p_j - p_i)``."""
