@@ -374,6 +374,8 @@ class PairModel:
         n = system.n_agents
         nx = system.state_dim
         self.system, self.i, self.j = system, i, j
+        self.networks, self.target = list(networks), target
+        self.next_state_in_domain = next_state_in_domain
         b = _Builder()
         self.region = region
         if region is None:

@@ -39,10 +39,12 @@ import highspy
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.bounds import offset_margin, safe_lp_lower_bound
 from shield.milp import LayerBounds, PairModel, Region, new_highs
 from shield.network import ReLUNetwork
+from shield.rbpua import sample_states
 
 __all__ = ["DirectionOutcome", "DirectionSolver", "solve_directions"]
 
@@ -72,6 +74,8 @@ class DirectionOutcome:
     solution: NDArray[np.float64] | None = None
 
 
+SEED_SAMPLES = 20_000
+"""Sampled states for the first starts of a step (:meth:`DirectionSolver.seed`)."""
 POLISH_MOVES = 30
 """At most this many moves to a neighbouring linear piece in :meth:`DirectionSolver.polish`."""
 
@@ -150,6 +154,53 @@ class DirectionSolver:
             else:
                 break
         return best, point
+
+    def seed(self, c: NDArray[np.float64], n: int = SEED_SAMPLES, seed: int = 0) -> float:
+        """Add to the pool the best sampled member of the set for direction ``c``, as a model
+        point (its linear piece's best point for ``c``): a start for MILPs that would otherwise
+        begin with an empty pool. Returns its value (``inf``: no member among the samples).
+
+        States come from :func:`shield.rbpua.sample_states` (seeded: the verifier stays a pure
+        function), measured with uniform noise and stepped by the real policies.
+        """
+        model, system, i, j = self.model, self.model.system, self.model.i, self.model.j
+        rng = np.random.default_rng(seed)
+        if model.target is None:
+            return np.inf
+        try:
+            target = Polygon(*model.target)
+        except ValueError:
+            return np.inf
+        s = sample_states(system, i, j, n, rng, target=target)
+        ys = [system.clip_state(s + rng.uniform(-1.0, 1.0, size=s.shape) * system.eps)
+              .reshape(n, -1) for _ in model.y]  # fmt: skip
+        value_of: dict[int, NDArray[np.float64]] = {}  # column -> its value per sample
+        nxt = []
+        for slot, agent in enumerate((i, j)):
+            net, cols = model.networks[agent], model.nets[agent]
+            h = ys[min(slot, len(ys) - 1)]
+            for k, (W, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+                z = h @ W.T + b
+                for n_idx, col in enumerate(cols.z[k] if k < len(cols.z) else cols.v):
+                    value_of[int(col)] = z[:, n_idx]
+                h = np.maximum(z, 0.0)
+            u = np.clip(z, system.u_low[agent], system.u_high[agent])
+            nxt.append(s[:, agent] @ system.A[agent].T + u @ system.B[agent].T + system.c[agent])
+        hit = target.contains(nxt[1][:, :2] - nxt[0][:, :2])
+        if model.next_state_in_domain:
+            for a, x_next in zip((i, j), nxt, strict=True):
+                hit &= np.all((x_next >= system.x_low[a]) & (x_next <= system.x_high[a]), axis=1)
+        members = np.nonzero(hit)[0]
+        if not len(members):
+            return np.inf
+        best = members[np.argmin((s[members, j, :2] - s[members, i, :2]) @ c)]
+        pre, threshold, _ = self._switches
+        pattern = np.array([value_of[int(col)][best] >= t for col, t in zip(pre, threshold,
+                            strict=True)], dtype=np.float64)  # fmt: skip
+        value, point = self._piece_lp(pattern, c)
+        if point is not None:
+            self.add_start(point)
+        return value
 
     def _lp_bound(self, c: NDArray[np.float64]) -> float:
         """A rigorous bound on the LP just solved (a model without binaries), by weak duality from
@@ -362,6 +413,9 @@ def solve_directions(
         if progress is not None:
             progress(1)
 
+    if target is not None and len(D):
+        for k in schedule.pending[:workers]:  # the MILPs that would start without a pool
+            solver.seed(D[k])
     try:
         stop = False
         while not stop and (schedule.pending or running):

@@ -187,42 +187,55 @@ def test_implied_offsets_are_sound_and_within_the_tolerance(workers):
                                (shifted @ D.T).min(axis=0), atol=1e-6)  # fmt: skip
 
 
-def test_polish_finds_true_members_no_worse_than_its_start():
-    """The local search over linear pieces returns points of the model that the real policies
-    and dynamics take into the target, and never a worse one than it started from."""
+def _assert_member(system, nets, model, x, value, c):
+    """``x`` is a point of the MILP (integral binaries, rows and bounds within the LP tolerance)
+    and a true member: the real policies give its controls, which take it into the target."""
+    a = model.arrays
+    A = np.zeros((model.n_row, model.n_col))
+    for r in range(model.n_row):
+        A[r, a["idx"][a["ptr"][r] : a["ptr"][r + 1]]] = a["val"][a["ptr"][r] : a["ptr"][r + 1]]
+    assert np.all(np.isin(x[a["integer"].astype(bool)], (0.0, 1.0)))
+    act = A @ x
+    assert np.all(act >= a["row_lo"] - 1e-6) and np.all(act <= a["row_hi"] + 1e-6)
+    assert np.all(x >= a["col_lo"] - 1e-6) and np.all(x <= a["col_hi"] + 1e-6)
+    s, y = x[model.s].reshape(2, 4), x[model.y[0]]
+    nxt = []
+    for agent in (0, 1):
+        u = np.clip(nets[agent](y[None])[0], system.u_low[agent], system.u_high[agent])
+        np.testing.assert_allclose(x[model.nets[agent].u], u, atol=1e-6)
+        nxt.append(system.A[agent] @ s[agent] + system.B[agent] @ u + system.c[agent])
+    rel = nxt[1][:2] - nxt[0][:2]
+    assert np.all(system.collision.H @ rel <= system.collision.d + 1e-6)
+    assert float(c @ (s[1, :2] - s[0, :2])) == pytest.approx(value, abs=1e-6)
+
+
+def _small_model(seed=8):
     system = make_scenario("rvo-pair-si").system
-    nets = _small_nets(np.random.default_rng(8), system.joint_state_dim)
+    nets = _small_nets(np.random.default_rng(seed), system.joint_state_dim)
     target = (system.collision.H, system.collision.d)
     region = full_region(system, 0, 1, target)
     bounds = interval_pair_bounds(system, nets, 0, 1, region)
     model = PairModel(system, nets, 0, 1, target, bounds, region=region)
     assert model.n_binaries > 0
+    return system, nets, model
+
+
+def test_polish_finds_true_members_no_worse_than_its_start():
+    """The local search over linear pieces returns true members of the set, never worse than
+    the point it started from; the seed from sampled states is a true member too."""
+    system, nets, model = _small_model()
     solver = DirectionSolver(model, {})
     D = unit_directions(12)
-    assert solver.solve(D[0]).status == "optimal"
-    a = model.arrays
-    A = np.zeros((model.n_row, model.n_col))
-    for r in range(model.n_row):
-        A[r, a["idx"][a["ptr"][r] : a["ptr"][r + 1]]] = a["val"][a["ptr"][r] : a["ptr"][r + 1]]
+    value = solver.seed(D[0])
+    assert np.isfinite(value) and len(solver.pool_x) == 1
+    _assert_member(system, nets, model, solver.pool_x[0], value, D[0])
+    out = solver.solve(D[0])
+    assert out.status == "optimal" and out.dual_bound <= value + 1e-9
     moved = 0
     for c in D[1:]:
         value, start = solver.best_start(c)
         better, x = solver.polish(start, c)
         assert x is not None and better <= value + 1e-9
         moved += better < value - 1e-9
-        # a point of the MILP: integral binaries, rows and bounds within the LP tolerance
-        assert np.all(np.isin(x[a["integer"].astype(bool)], (0.0, 1.0)))
-        act = A @ x
-        assert np.all(act >= a["row_lo"] - 1e-6) and np.all(act <= a["row_hi"] + 1e-6)
-        assert np.all(x >= a["col_lo"] - 1e-6) and np.all(x <= a["col_hi"] + 1e-6)
-        # and a true member: the real policies give its controls, which reach the target
-        s, y = x[model.s].reshape(2, 4), x[model.y[0]]
-        nxt = []
-        for agent in (0, 1):
-            u = np.clip(nets[agent](y[None])[0], system.u_low[agent], system.u_high[agent])
-            np.testing.assert_allclose(x[model.nets[agent].u], u, atol=1e-6)
-            nxt.append(system.A[agent] @ s[agent] + system.B[agent] @ u + system.c[agent])
-        rel = nxt[1][:2] - nxt[0][:2]
-        assert np.all(system.collision.H @ rel <= system.collision.d + 1e-6)
-        assert float(c @ (s[1, :2] - s[0, :2])) == pytest.approx(better, abs=1e-6)
+        _assert_member(system, nets, model, x, better, c)
     assert moved >= 3  # it does find better points than the pool's
