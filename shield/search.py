@@ -3,8 +3,11 @@
 Every direction of a step minimises ``c_k . (p_j - p_i)`` over the *same* feasible set, so a
 feasible point found for one direction is a feasible point of all of them. :class:`DirectionSolver`
 keeps a pool of every feasible point found so far and starts each MILP from the pool's best point
-for the new direction (``Highs.setSolution``); it only makes the search faster, the reported offset
-is still HiGHS's dual bound (minus :func:`shield.bounds.offset_margin`, applied by the caller).
+for the new direction (``Highs.setSolution``), after a local search over the linear pieces of
+the policies (:meth:`DirectionSolver.polish`); the first MILPs of a step start from a sampled
+member of the set (:meth:`DirectionSolver.seed`). This only makes the search faster: the
+reported offset is still HiGHS's dual bound (a weak-duality LP bound for a model without
+binaries), minus :func:`shield.bounds.offset_margin`, applied by the caller.
 
 **Implied directions.** The support function ``h(c) = min c . Δ`` of a set is concave and
 positively homogeneous: ``h(α a + β b) >= α h(a) + β h(b)`` for ``α, β >= 0``. So once the two
@@ -289,8 +292,9 @@ class _Spec:
 IMPLIED_TOL = 1e-4
 """A direction is implied by its neighbours (no MILP) when a known feasible point is within this
 of the bound they imply (see the module docstring): its offset is then at most this below the
-optimum. On the reference pairs, 5 of the 40 directions of the single integrator and 6 of the
-double integrator are implied; side by side with the previous schedule on 2 workers, the pairs
+optimum. On the reference pairs, 7 of the 40 directions of the single integrator and 6 of the
+double integrator are implied; with this alone (before the starts of :meth:`DirectionSolver.polish`
+and :meth:`DirectionSolver.seed`), side by side with the previous schedule on 2 workers, the pairs
 took 0.84-0.98x and 0.85-0.93x the time (``benchmarks/bench_verify.py``)."""
 
 _WORKER: dict[str, Any] = {}
