@@ -154,7 +154,7 @@ class OnlineChecker:
                 if sets.empty[s]:
                     self._offs[s, p, k_max] = np.inf  # nothing to meet: always separated
                 else:
-                    self._offs[s, p, k_max:] = _support_lp(d, o, _AXES)
+                    self._offs[s, p, k_max:] = _rbpoa_support(d, o, _AXES)
         self._abs_dirs = np.abs(self._dirs)
         self._dx, self._dy = self._dirs[..., 0], self._dirs[..., 1]  # (steps, P, K)
         eps_pos = system.eps[:, POSITION]
@@ -258,7 +258,7 @@ class OnlineChecker:
                 continue  # an RBPOA facet separates
             # The polytope's facets: min over the RBPOA of a . Delta, by LP on the RBPOA.
             sets = self._pair_sets[pair]
-            mins = _support_lp(sets.directions[s], sets.offsets[s], poly.H)
+            mins = _rbpoa_support(sets.directions[s], sets.offsets[s], poly.H)
             if np.any(mins > poly.d + self.tol):
                 continue
             return False
@@ -494,7 +494,7 @@ def _build_lp(directions: NDArray, offsets: NDArray):
     return h
 
 
-def _support_lp(directions: NDArray, offsets: NDArray, normals: NDArray) -> NDArray[np.float64]:
+def _rbpoa_support(directions: NDArray, offsets: NDArray, normals: NDArray) -> NDArray[np.float64]:
     """``min a . Delta`` over the RBPOA ``{c_k . Delta >= o_k}`` for each row ``a`` of ``normals``,
     from the polygon's vertices, lowered by ``1e-9 (1 + |value|)`` for their rounding.
 

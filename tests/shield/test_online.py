@@ -290,7 +290,7 @@ def test_pair_difference_product_is_exact():
 def test_rbpoa_support_is_exact_and_never_above_the_minimum():
     """The axis supports of an RBPOA come from its vertices: at most rounding below the true
     minimum, never above it (an LP's objective can sit above it by its optimality tolerance)."""
-    from shield.online import _support_lp
+    from shield.online import _rbpoa_support
 
     rng = np.random.default_rng(3)
     D = unit_directions(40)
@@ -300,8 +300,8 @@ def test_rbpoa_support_is_exact_and_never_above_the_minimum():
         offsets = rbpoa.support(D)
         # the polygon the offsets describe, and its true minima, from its exact vertices
         truth = Polygon(-D, -offsets).support(normals)
-        got = _support_lp(D, offsets, normals)
+        got = _rbpoa_support(D, offsets, normals)
         assert np.all(got <= truth)
         np.testing.assert_allclose(got, truth, atol=1e-7)
     half = np.where(D[:, 0] > 0.1, np.inf, 1.0)  # no bound towards +x: unbounded
-    assert np.all(_support_lp(D, -half, normals) == -np.inf)
+    assert np.all(_rbpoa_support(D, -half, normals) == -np.inf)
