@@ -60,3 +60,24 @@ def test_verify_method_cells(tmp_path, reference, capsys):
     far = cert.check(np.array([2.0, 2.0, 0, 0, 8.0, 8.0, 0, 0]))  # 6 apart: beyond any reach
     near = cert.check(np.array([5.0, 5.0, 0, 0, 5.5, 5.0, 0, 0]))  # inside the collision box
     assert far.certified.tolist() == [[True]] and near.certified.tolist() == [[False]]
+
+
+def test_verify_reports_implied_directions(tmp_path, capsys):
+    """Constant policies: most of 16 directions are implied by their neighbours; the table says
+    so, and the certificate (validated on load) records them."""
+    import numpy as np
+
+    pols = []
+    for k, u in enumerate([(0.3, -0.2), (-0.5, 0.1)]):
+        path = tmp_path / f"const_{k}.npz"
+        np.savez(path, W0=np.zeros((3, 8)), b0=np.ones(3), W1=np.zeros((2, 3)), b1=np.array(u))
+        pols.append(str(path))
+    out = tmp_path / "cert.json"
+    rc = main(["verify", "--scenario", "rvo-pair-si", "--policies", *pols, "--directions", "16",
+               "--out", str(out), "--no-progress", "--no-cache"])  # fmt: skip
+    assert rc == 0
+    text = capsys.readouterr().out
+    status = load_certificate(out).data["pairs"][0]["steps"][0]["status"]
+    n = status.count("implied")
+    assert n >= 4 and set(status) == {"optimal", "implied"}
+    assert f"directions: {n} of 16 implied" in text

@@ -171,6 +171,10 @@ def run(args: argparse.Namespace) -> int:
             p = None if later["empty"] else polygon_from_offsets(D, later["offsets"])
             a = "empty" if later["empty"] else ("unbounded" if p is None else f"{p.area:.3f}")
             print(f"{'':>8} step {k}: area {a}, inside collision set: {later['verified_safe']}")
+    statuses = [st for e in data["pairs"] for step in e["steps"] for st in step["status"]]
+    if "implied" in statuses:
+        print(f"directions: {statuses.count('implied')} of {len(statuses)} implied by their two "
+              "neighbours' offsets, without a MILP (at most 1e-4 below the optimum)")  # fmt: skip
     n_all = len(system.pairs)
     print(f"pairs: {len(data['pairs'])}/{n_all} in the certificate ({report.count('computed')} "
           f"computed, {report.count('cached')} cached, {report.count('resumed')} resumed) in "
