@@ -518,6 +518,18 @@ class PairModel:
         self.h = h
         return h
 
+    def lp_bound(self, cost: NDArray[np.float64], row_duals: Sequence[float]) -> float:
+        """A rigorous lower bound on ``min cost . x`` over this model's LP relaxation, by weak
+        duality from the row multipliers HiGHS returned (:func:`shield.bounds.
+        safe_lp_lower_bound`; both sign conventions are tried, each gives a valid bound). A
+        wrong or inaccurate dual only loosens it."""
+        a, duals = self.arrays, np.asarray(row_duals, dtype=np.float64)
+        return max(
+            safe_lp_lower_bound(cost, a["ptr"], a["idx"], a["val"], a["row_lo"], a["row_hi"],
+                                a["col_lo"], a["col_hi"], sign * duals)  # fmt: skip
+            for sign in (1.0, -1.0)
+        )
+
     def switches(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
         """Every binary as ``(value column, threshold, binary column)``: the binary is 1 exactly
         when the value is at least the threshold (a hidden neuron's pre-activation and 0, or a raw
@@ -645,7 +657,6 @@ def tighten_bounds(
     for k in [k for _ in range(max(1, int(rounds))) for k in range(depth)]:
         model = PairModel(system, networks, i, j, target, bounds, relax=True, **kwargs)
         model.attach(h)
-        a = model.arrays
         cost = np.zeros(model.n_col)
         for agent in (i, j):
             net_cols = model.nets[agent]
@@ -672,16 +683,9 @@ def tighten_bounds(
                     if status != highspy.HighsModelStatus.kOptimal:
                         h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([0.0]))
                         continue  # keep the old (valid) bound
-                    duals = np.asarray(h.getSolution().row_dual)
                     cost[:] = 0.0
                     cost[col] = sense
-                    bound = max(
-                        safe_lp_lower_bound(
-                            cost, a["ptr"], a["idx"], a["val"], a["row_lo"], a["row_hi"],
-                            a["col_lo"], a["col_hi"], sgn * duals,
-                        )
-                        for sgn in (1.0, -1.0)
-                    )
+                    bound = model.lp_bound(cost, h.getSolution().row_dual)
                     h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([0.0]))
                     if not np.isfinite(bound):
                         continue

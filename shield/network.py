@@ -80,17 +80,21 @@ class ReLUNetwork:
 
     def __call__(self, y: ArrayLike) -> NDArray[np.float64]:
         """Forward pass on ``(input_dim,)`` or a batch ``(..., input_dim)`` (no output clipping)."""
+        return self.pre_activations(y)[-1]
+
+    def pre_activations(self, y: ArrayLike) -> list[NDArray[np.float64]]:
+        """Every layer's pre-activation ``z_k = W_k h_{k-1} + b_k`` on ``y`` (the last is the raw
+        output), for ``(input_dim,)`` or a batch ``(..., input_dim)``."""
         h = np.asarray(y, dtype=np.float64)
         if h.shape[-1] != self.input_dim:
             raise ValueError(
                 f"{self.source}: expects inputs of size {self.input_dim}, got shape {h.shape}"
             )
-        last = len(self.weights) - 1
-        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w.T + b
-            if k < last:
-                h = np.maximum(h, 0.0)
-        return h
+        out = []
+        for w, b in zip(self.weights, self.biases, strict=True):
+            out.append(h @ w.T + b)
+            h = np.maximum(out[-1], 0.0)
+        return out
 
     def sha256(self) -> str:
         """Hash of the weights (layer by layer, float64 little-endian): the certificate's key."""

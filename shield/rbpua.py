@@ -90,19 +90,47 @@ def simulate_step(
     :param noise_low: the noise is ``eps * U(noise_low, 1)``; ``-1`` is the real (symmetric) model.
     """
     n = s.shape[0]
-    flat = s.reshape(n, -1)
 
     def measure() -> NDArray[np.float64]:
         e = rng.uniform(noise_low, 1.0, size=s.shape) * system.eps
         return system.clip_state(s + e).reshape(n, -1)
 
     y_shared = measure() if system.measurement == "shared" else None
-    out = np.empty((n, len(agents), system.state_dim))
+    ys = [y_shared if y_shared is not None else measure() for _ in agents]
+    return closed_loop_step(system, networks, s, ys, agents)
+
+
+def closed_loop_step(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    s: NDArray[np.float64],
+    measurements: Sequence[NDArray[np.float64]],
+    agents: Sequence[int],
+) -> NDArray[np.float64]:
+    """Next states of ``agents`` (``(n, len(agents), 4)``) from true joint states ``s`` (``(n, N,
+    4)``), each agent's policy seeing its own row of ``measurements[k]`` (``(n, N * 4)``)."""
+    flat = s.reshape(s.shape[0], -1)
+    out = np.empty((s.shape[0], len(agents), system.state_dim))
     for k, a in enumerate(agents):
-        y = y_shared if y_shared is not None else measure()
-        u = np.clip(networks[a](y), system.u_low[a], system.u_high[a])
+        u = np.clip(networks[a](measurements[k]), system.u_low[a], system.u_high[a])
         out[:, k] = flat[:, a * 4 : a * 4 + 4] @ system.A[a].T + u @ system.B[a].T + system.c[a]
     return out
+
+
+def reaches_target(
+    system: MultiAgentSystem,
+    nxt: NDArray[np.float64],
+    target: Polygon,
+    agents: tuple[int, int],
+    next_state_in_domain: bool,
+) -> NDArray[np.bool_]:
+    """Whether next states ``nxt`` (``(n, 2, 4)``, of ``agents = (i, j)``) put ``p_j - p_i`` in
+    ``target`` (and, with ``next_state_in_domain``, both next states in X)."""
+    hit = target.contains(nxt[:, 1, :2] - nxt[:, 0, :2])
+    if next_state_in_domain:
+        hit &= np.all((nxt >= system.x_low[list(agents)]) & (nxt <= system.x_high[list(agents)]),
+                      axis=(1, 2))  # fmt: skip
+    return hit
 
 
 def rbpua_samples(
@@ -140,9 +168,7 @@ def rbpua_samples(
         b = min(batch, n - done)
         s = sample_states(system, i, j, b, rng, near_fraction=near_fraction, target=target)
         nxt = simulate_step(system, networks, s, rng, (i, j))
-        hit = target.contains(nxt[:, 1, :2] - nxt[:, 0, :2])
-        if next_state_in_domain:
-            hit &= np.all((nxt >= system.x_low[[i, j]]) & (nxt <= system.x_high[[i, j]]), (1, 2))
+        hit = reaches_target(system, nxt, target, (i, j), next_state_in_domain)
         kept.append(s[hit, j, :2] - s[hit, i, :2])
         done += b
     return np.concatenate(kept) if kept else np.zeros((0, 2))

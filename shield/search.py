@@ -44,10 +44,10 @@ from numpy.typing import NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
-from shield.bounds import offset_margin, safe_lp_lower_bound
+from shield.bounds import offset_margin
 from shield.milp import LayerBounds, PairModel, Region, new_highs
 from shield.network import ReLUNetwork
-from shield.rbpua import sample_states
+from shield.rbpua import closed_loop_step, reaches_target, sample_states
 
 __all__ = ["DirectionOutcome", "DirectionSolver", "solve_directions"]
 
@@ -177,47 +177,33 @@ class DirectionSolver:
         s = sample_states(system, i, j, n, rng, target=target)
         ys = [system.clip_state(s + rng.uniform(-1.0, 1.0, size=s.shape) * system.eps)
               .reshape(n, -1) for _ in model.y]  # fmt: skip
-        value_of: dict[int, NDArray[np.float64]] = {}  # column -> its value per sample
-        nxt = []
-        for slot, agent in enumerate((i, j)):
-            net, cols = model.networks[agent], model.nets[agent]
-            h = ys[min(slot, len(ys) - 1)]
-            for k, (W, b) in enumerate(zip(net.weights, net.biases, strict=True)):
-                z = h @ W.T + b
-                for n_idx, col in enumerate(cols.z[k] if k < len(cols.z) else cols.v):
-                    value_of[int(col)] = z[:, n_idx]
-                h = np.maximum(z, 0.0)
-            u = np.clip(z, system.u_low[agent], system.u_high[agent])
-            nxt.append(s[:, agent] @ system.A[agent].T + u @ system.B[agent].T + system.c[agent])
-        hit = target.contains(nxt[1][:, :2] - nxt[0][:, :2])
-        if model.next_state_in_domain:
-            for a, x_next in zip((i, j), nxt, strict=True):
-                hit &= np.all((x_next >= system.x_low[a]) & (x_next <= system.x_high[a]), axis=1)
-        members = np.nonzero(hit)[0]
+        seen = [ys[min(slot, len(ys) - 1)] for slot in range(2)]  # what the policies of i, j see
+        nxt = closed_loop_step(system, model.networks, s, seen, (i, j))
+        members = np.nonzero(reaches_target(system, nxt, target, (i, j),
+                                            model.next_state_in_domain))[0]  # fmt: skip
         if not len(members):
             return np.inf
         best = members[np.argmin((s[members, j, :2] - s[members, i, :2]) @ c)]
+        value_of: dict[int, float] = {}  # column -> its value at the best member
+        for slot, agent in enumerate((i, j)):
+            cols = model.nets[agent]
+            layers = model.networks[agent].pre_activations(seen[slot][best])
+            for z_cols, z in zip([*cols.z, cols.v], layers, strict=True):
+                value_of.update(zip(z_cols.tolist(), z.tolist(), strict=True))
         pre, threshold, _ = self._switches
-        pattern = np.array([value_of[int(col)][best] >= t for col, t in zip(pre, threshold,
-                            strict=True)], dtype=np.float64)  # fmt: skip
+        pattern = np.array([value_of[int(col)] >= t for col, t in zip(pre, threshold, strict=True)],
+                           dtype=np.float64)  # fmt: skip
         value, point = self._piece_lp(pattern, c)
         if point is not None:
             self.add_start(point)
         return value
 
     def _lp_bound(self, c: NDArray[np.float64]) -> float:
-        """A rigorous bound on the LP just solved (a model without binaries), by weak duality from
-        HiGHS's row duals (:func:`shield.bounds.safe_lp_lower_bound`; HiGHS reports no MIP dual
-        bound for an LP, and its objective value is a primal value, not a bound)."""
-        a = self.model.arrays
+        """The weak-duality bound of the LP just solved (a model without binaries: HiGHS reports
+        no MIP dual bound for an LP, and its objective value is a primal value, not a bound)."""
         cost = np.zeros(self.model.n_col)
         cost[self.cols] = self.model.direction_cost(c)
-        duals = np.asarray(self.h.getSolution().row_dual, dtype=np.float64)
-        return max(
-            safe_lp_lower_bound(cost, a["ptr"], a["idx"], a["val"], a["row_lo"], a["row_hi"],
-                                a["col_lo"], a["col_hi"], sign * duals)  # fmt: skip
-            for sign in (1.0, -1.0)
-        )
+        return self.model.lp_bound(cost, self.h.getSolution().row_dual)
 
     def witness(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], list[NDArray]]:
         """The true joint state ``(N, nx)`` and measurement(s) of the model point ``x``."""

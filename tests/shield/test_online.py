@@ -298,8 +298,12 @@ def test_rbpoa_support_is_exact_and_never_above_the_minimum():
     for _ in range(20):
         rbpoa = Polygon.from_vertices(rng.normal(scale=3.0, size=(12, 2)))
         offsets = rbpoa.support(D)
-        # the polygon the offsets describe, and its true minima, from its exact vertices
-        truth = Polygon(-D, -offsets).support(normals)
+        # every half-plane supports the convex set, so the polygon they describe has as vertices
+        # the crossings of consecutive facet lines (D is in angular order): its true minima
+        nxt = np.roll(np.arange(40), -1)
+        corners = np.array([np.linalg.solve(D[[k, m]], offsets[[k, m]]) for k, m in
+                            zip(range(40), nxt, strict=True)])  # fmt: skip
+        truth = (corners @ normals.T).min(axis=0)
         got = _rbpoa_support(D, offsets, normals)
         assert np.all(got <= truth)
         np.testing.assert_allclose(got, truth, atol=1e-7)
