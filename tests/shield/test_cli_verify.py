@@ -49,6 +49,8 @@ def test_verify_method_cells(tmp_path, reference, capsys):
                "--method", "cells", "--time-limit", "2", "--out", str(out), "--no-progress",
                "--no-cache"])  # fmt: skip
     assert rc == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if "(0, 1)" in line)
+    assert "cell bound" in row and "optimal" not in row
     cert = load_certificate(out)
     assert cert.data["options"]["method"] == "cells"
     assert "cell_bound" in cert.data["options"]["margin"]
@@ -81,3 +83,5 @@ def test_verify_reports_implied_directions(tmp_path, capsys):
     n = status.count("implied")
     assert n >= 4 and set(status) == {"optimal", "implied"}
     assert f"directions: {n} of 16 implied" in text
+    row = next(line for line in text.splitlines() if "(0, 1)" in line)
+    assert f"optimal, {n} implied" in row

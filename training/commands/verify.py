@@ -115,6 +115,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")  # fmt: skip
 
 
+def status_summary(statuses: list[str], empty: bool) -> str:
+    """The status column of one pair's first step: ``optimal`` only when every direction was
+    solved to optimality; otherwise what bounds the others (``3 stopped``, ``cell bound``,
+    ``optimal, 7 implied``), the weakest first."""
+    if empty:
+        return "infeasible"
+    stopped = statuses.count("time_limit")
+    if stopped:
+        return f"{stopped} stopped"
+    if "cell_bound" in statuses:
+        return "cell bound"
+    implied = statuses.count("implied")
+    return f"optimal, {implied} implied" if implied else "optimal"
+
+
 def run(args: argparse.Namespace) -> int:
     """Verify, print a per-pair table, write the certificate (rewritten after every pair)."""
     from rebar_env.geometry import unit_directions
@@ -154,19 +169,18 @@ def run(args: argparse.Namespace) -> int:
         print(note, file=sys.stderr)
     data = report.certificate
     source = {o.agents: o.source for o in report.outcomes}
-    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<12} "
+    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<19} "
           f"{'from':<9} verdict")  # fmt: skip
     for entry in data["pairs"]:
         agents = tuple(entry["agents"])
         st = entry["steps"][0]
         poly = None if st["empty"] else polygon_from_offsets(st["directions"], st["offsets"])
         area = "empty" if st["empty"] else ("unbounded" if poly is None else f"{poly.area:.3f}")
-        stopped = sum(s == "time_limit" for s in st["status"])
-        status = f"{stopped} stopped" if stopped else ("infeasible" if st["empty"] else "optimal")
+        status = status_summary(st["status"], st["empty"])
         verdict = "SAFE" if entry["verified_safe"] else "not verified"
         binaries = st.get("profile", {}).get("binaries", "")
         print(f"{str(agents):>8} {entry['seconds']:8.1f} {binaries:>9} {area:>9}  "
-              f"{status:<12} {source.get(agents, '?'):<9} {verdict}")  # fmt: skip
+              f"{status:<19} {source.get(agents, '?'):<9} {verdict}")  # fmt: skip
         for k, later in enumerate(entry["steps"][1:], start=2):
             p = None if later["empty"] else polygon_from_offsets(D, later["offsets"])
             a = "empty" if later["empty"] else ("unbounded" if p is None else f"{p.area:.3f}")
