@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -45,8 +45,15 @@ from numpy.typing import NDArray
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.crown import linear_bounds
-from shield.milp import measurement_domain, noise_radius
+from shield.milp import (
+    PairModel,
+    full_region,
+    interval_pair_bounds,
+    measurement_domain,
+    noise_radius,
+)
 from shield.network import ReLUNetwork
+from shield.pieces import PieceSearch
 from shield.rbpua import sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
@@ -447,6 +454,22 @@ class _Members:
             self.value[k] = vals[best[k], k]
             self.s[k], self.e[k] = s[ok[best[k]]].copy(), e[ok[best[k]]].copy()
 
+    def polish(self, pieces: PieceSearch) -> None:
+        """From each direction's best member, :meth:`PieceSearch.polish` over the linear pieces
+        of the two policies (a few LPs per direction); the points it finds are offered like any
+        other state, so only those the real policies take into the target count."""
+        model, n = pieces.model, self.system.n_agents
+        for k in range(len(self.D)):
+            if self.s[k] is None:
+                continue
+            y = self.system.clip_state(self.s[k] + self.e[k]).reshape(-1)
+            _, x = pieces.polish(pieces.pattern([y, y]), self.D[k])
+            if x is None:
+                continue
+            s = x[model.s].reshape(1, n, -1)
+            e = np.clip(x[model.y[0]].reshape(1, n, -1) - s, -self.system.eps, self.system.eps)
+            self.offer(s, e)
+
     def search(self, rng: np.random.Generator, population: int = 32, iters: int = 25) -> None:
         """Local search from each direction's best member (directions without one are skipped)."""
         sys_, i, j = self.system, self.i, self.j
@@ -471,6 +494,26 @@ class _Members:
             better = score2 < score
             s[better], e[better], score[better] = s2[better], e2[better], score2[better]
             self.offer(s2[better], e2[better])
+
+
+def _member_pieces(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+) -> PieceSearch | None:
+    """The linear pieces of the pair's exact model (interval bounds, no next-state rows), with
+    one measurement for both policies as :class:`_Members` steps them (a member of that is a
+    member for independent measurements too), and the target shrunk by ``1e-5`` so that its
+    points survive the check with the real policies (``None``: no state of X reaches it)."""
+    shared = replace(system, measurement="shared")
+    region = full_region(shared, i, j, target)
+    if region is None:
+        return None
+    bounds = interval_pair_bounds(shared, networks, i, j, region)
+    model = PairModel(shared, networks, i, j, target, bounds, region=region)
+    return PieceSearch(model, target_margin=1e-5)
 
 
 def _sample_nodes(
@@ -510,6 +553,7 @@ def cell_offsets(
     attack: int = 2_000,
     attack_every: int = 5,
     gap: float = 1e-3,
+    polish: bool = True,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -536,6 +580,10 @@ def cell_offsets(
         (this many per node) look for members of the set below the best one known; ``0``: none.
     :param attack_every: see ``attack``.
     :param gap: stop when every offset is within ``gap`` of the best member known.
+    :param polish: after each search for members, also walk from each direction's best member
+        over the linear pieces of the two policies (:class:`shield.pieces.PieceSearch`, LPs of
+        the pair's exact model). It finds members only, so it tightens ``members_min`` (and the
+        pruning against it), never the offsets' soundness.
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search.
@@ -554,11 +602,14 @@ def cell_offsets(
     rng = np.random.default_rng(seed)
     target_poly = Polygon(H, d)
     members = _Members(system, networks, i, j, D, target_poly)
+    pieces = _member_pieces(system, networks, i, j, (H, d)) if polish else None
     if samples:
         s0 = sample_states(system, i, j, int(samples), rng, target=target_poly)
         e0 = rng.uniform(-1.0, 1.0, size=s0.shape) * system.eps
         members.offer(s0, e0)
         members.search(rng)
+        if pieces is not None:
+            members.polish(pieces)
         pairs.upper = members.value.copy()
     pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
     rounds, stopped_by, reported = 0, "rounds", 0
@@ -595,6 +646,8 @@ def cell_offsets(
             members.offer(*_sample_nodes(system, i, j, cells, pairs.pi[best], pairs.pj[best],
                                          attack, rng))  # fmt: skip
             members.search(rng)
+            if pieces is not None:
+                members.polish(pieces)
             if np.any(members.value < pairs.upper):
                 pairs.upper = np.minimum(pairs.upper, members.value)
                 pairs.prune()

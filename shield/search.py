@@ -47,6 +47,7 @@ from rebar_env.system import MultiAgentSystem
 from shield.bounds import offset_margin
 from shield.milp import LayerBounds, PairModel, Region, new_highs
 from shield.network import ReLUNetwork
+from shield.pieces import POLISH_MOVES, PieceSearch
 from shield.rbpua import closed_loop_step, reaches_target, sample_states
 
 __all__ = ["DirectionOutcome", "DirectionSolver", "solve_directions"]
@@ -79,8 +80,6 @@ class DirectionOutcome:
 
 SEED_SAMPLES = 20_000
 """Sampled states for the first starts of a step (:meth:`DirectionSolver.seed`)."""
-POLISH_MOVES = 30
-"""At most this many moves to a neighbouring linear piece in :meth:`DirectionSolver.polish`."""
 
 
 class DirectionSolver:
@@ -96,8 +95,14 @@ class DirectionSolver:
         self.cols = model.objective_columns().astype(np.int32)
         self.pool_rel: list[NDArray[np.float64]] = []  # p_j - p_i of each pool point
         self.pool_x: list[NDArray[np.float64]] = []  # the pool points (all columns)
-        self._piece: highspy.Highs | None = None  # the LP of one linear piece (:meth:`polish`)
-        self._switches = model.switches()
+        self._pieces: PieceSearch | None = None  # the LP of one linear piece (:meth:`polish`)
+
+    @property
+    def pieces(self) -> PieceSearch:
+        """The local search over linear pieces (built on first use)."""
+        if self._pieces is None:
+            self._pieces = PieceSearch(self.model)
+        return self._pieces
 
     def best_start(self, c: NDArray[np.float64]) -> tuple[float, NDArray[np.float64] | None]:
         """The pool's smallest ``c . (p_j - p_i)`` and its point (``inf, None``: empty pool)."""
@@ -107,56 +112,21 @@ class DirectionSolver:
         k = int(np.argmin(values))
         return float(values[k]), self.pool_x[k]
 
-    def _piece_lp(
-        self, pattern: NDArray[np.float64], c: NDArray[np.float64]
-    ) -> tuple[float, NDArray[np.float64] | None]:
-        """Minimise ``c . (p_j - p_i)`` over the linear piece of the binaries ``pattern``."""
-        if self._piece is None:
-            lp = self.model.to_highs_lp()
-            lp.integrality_ = []
-            self._piece = new_highs()
-            self._piece.passModel(lp)
-        h, binary = self._piece, self._switches[2].astype(np.int32)
-        h.changeColsBounds(len(binary), binary, pattern, pattern)
-        h.changeColsCost(len(self.cols), self.cols, self.model.direction_cost(c))
-        h.run()
-        if h.getModelStatus() != _MS.kOptimal:
-            return np.inf, None
-        x = np.asarray(h.getSolution().col_value, dtype=np.float64)
-        x[binary] = pattern
-        return float(self.model.direction_cost(c) @ x[self.cols]), x
-
     def polish(
         self, x: NDArray[np.float64], c: NDArray[np.float64], max_moves: int = POLISH_MOVES
     ) -> tuple[float, NDArray[np.float64] | None]:
-        """A local search for a better start than ``x`` for direction ``c`` (a search aid only).
-
-        The best point of ``x``'s linear piece (every binary fixed: an LP), then, while it
-        improves, the best point of a neighbouring piece: one binary flipped whose value sits on
-        its threshold. About 3 LPs of a millisecond per direction. On the reference pairs (2
-        workers, with the implied directions) the branch and bound then needs 28,400-29,100
-        nodes instead of 40,300-41,700 (single integrator) and 9,300 instead of 12,200 (double
-        integrator): the MILP prunes against a better incumbent from its first node.
+        """A local search for a better start than ``x`` for direction ``c`` (a search aid only):
+        :meth:`PieceSearch.polish` from ``x``'s linear piece. About 3 LPs of a millisecond per
+        direction. On the reference pairs (2 workers, with the implied directions) the branch
+        and bound then needs 28,400-29,100 nodes instead of 40,300-41,700 (single integrator)
+        and 9,300 instead of 12,200 (double integrator): the MILP prunes against a better
+        incumbent from its first node.
 
         :return: the value and the point, or ``(inf, None)`` when the piece's LP fails.
         """
         if self.model.n_binaries == 0:
             return np.inf, None
-        pattern = np.round(x[self._switches[2]])
-        best, point = self._piece_lp(pattern, c)
-        for _ in range(max_moves if point is not None else 0):
-            pre, threshold, _ = self._switches
-            on_edge = np.nonzero(np.abs(point[pre] - threshold) <= 1e-6)[0]
-            for n in on_edge:
-                flipped = pattern.copy()
-                flipped[n] = 1.0 - flipped[n]
-                value, other = self._piece_lp(flipped, c)
-                if value < best - 1e-9:
-                    best, point, pattern = value, other, flipped
-                    break
-            else:
-                break
-        return best, point
+        return self.pieces.polish(np.round(x[self.pieces.binary]), c, max_moves)
 
     def seed(self, c: NDArray[np.float64], n: int = SEED_SAMPLES, seed: int = 0) -> float:
         """Add to the pool the best sampled member of the set for direction ``c``, as a model
@@ -184,16 +154,7 @@ class DirectionSolver:
         if not len(members):
             return np.inf
         best = members[np.argmin((s[members, j, :2] - s[members, i, :2]) @ c)]
-        value_of: dict[int, float] = {}  # column -> its value at the best member
-        for slot, agent in enumerate((i, j)):
-            cols = model.nets[agent]
-            layers = model.networks[agent].pre_activations(seen[slot][best])
-            for z_cols, z in zip([*cols.z, cols.v], layers, strict=True):
-                value_of.update(zip(z_cols.tolist(), z.tolist(), strict=True))
-        pre, threshold, _ = self._switches
-        pattern = np.array([value_of[int(col)] >= t for col, t in zip(pre, threshold, strict=True)],
-                           dtype=np.float64)  # fmt: skip
-        value, point = self._piece_lp(pattern, c)
+        value, point = self.pieces.solve(self.pieces.pattern([v[best] for v in seen]), c)
         if point is not None:
             self.add_start(point)
         return value

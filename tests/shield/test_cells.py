@@ -66,15 +66,30 @@ def test_clipped_support_network_is_exact():
 
 @pytest.mark.parametrize("case", ["single_integrator_epoch19", "double_integrator_epoch15"])
 def test_cell_offsets_never_exceed_the_exact_reference(reference, case):
-    """The cell bound is a relaxation: every offset lies below the exact MILP minimum."""
+    """The cell bound is a relaxation: every offset lies below the exact MILP minimum. The
+    members found lie above the exact minimum of the set the cells bound (no next-state rows,
+    unlike the reference), and the local search over linear pieces reaches it."""
     system, nets, D, ref_min = reference_case(reference, case)
     res = cell_offsets(system, nets, 0, 1, D, (system.collision.H, system.collision.d),
                        time_limit=3.0, samples=100_000)  # fmt: skip
     assert not res.empty and res.rounds > 0
     assert np.all(res.offsets <= ref_min + 1e-6), np.max(res.offsets - ref_min)
-    # sampled members of the set lie above the exact minimum too (they are true members)
-    finite = np.isfinite(res.members_min)
-    assert finite.any() and np.all(res.members_min[finite] >= ref_min[finite] - 1e-6)
+    ks = [13, 19, 21, 29]
+    exact = np.array(verify_pair(system, nets, 0, 1, D[ks]).steps[0].offsets)
+    members = res.members_min[ks]
+    assert np.all(np.isfinite(members)) and np.all(members >= exact - 1e-6), members - exact
+    assert np.any(members <= exact + 1e-4), members - exact
+
+
+def test_cell_members_without_their_local_search(reference):
+    """``polish=False`` keeps only the sampled members: never better than with the search."""
+    system, nets, D, _ = reference_case(reference, "double_integrator_epoch15")
+    target = (system.collision.H, system.collision.d)
+    kw = dict(time_limit=1.0, samples=50_000, max_rounds=3)
+    plain = cell_offsets(system, nets, 0, 1, D, target, polish=False, **kw)
+    searched = cell_offsets(system, nets, 0, 1, D, target, **kw)
+    assert np.all(searched.members_min <= plain.members_min + 1e-12)
+    assert np.sum(searched.members_min < plain.members_min - 1e-3) >= 5
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,115 @@
+"""The linear pieces of a pair model, and a local search over them for good members of the set.
+
+Fixing every binary of a :class:`~shield.milp.PairModel` (every hidden neuron's phase and every
+control's clip) leaves an LP: the best point of one *linear piece* of the two policies for a
+direction ``c``. :class:`PieceSearch` solves such LPs and walks from piece to piece: from a
+point, to the best point of its piece, then across a neuron that sits on its threshold to the
+neighbouring piece while that improves ``c . (p_j - p_i)``.
+
+It only ever finds feasible points, never bounds: :mod:`shield.search` uses it for the MILPs'
+starting points, :mod:`shield.cells` for members of the set, which bound each exact minimum from
+above (there every point is checked again with the real policies before it counts).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import highspy
+import numpy as np
+from numpy.typing import NDArray
+
+from shield.highs import new_highs
+from shield.milp import PairModel
+
+__all__ = ["PieceSearch", "POLISH_MOVES"]
+
+POLISH_MOVES = 30
+"""At most this many moves to a neighbouring piece per :meth:`PieceSearch.polish`."""
+
+_ON_THRESHOLD = 1e-6
+
+
+class PieceSearch:
+    """The LP of one linear piece of ``model`` (one ``Highs``, built once; each query changes
+    only the binaries' bounds and the costs).
+
+    :param model: the pair model (its integrality is dropped here).
+    :param target_margin: solve with the target rows ``H Δ' <= d - target_margin``, so that the
+        points found stay inside the target when the real policies are evaluated at them (the
+        LP meets its rows only to its feasibility tolerance); ``0``: the model's own rows, whose
+        points are feasible starts for the model's MILP.
+    """
+
+    def __init__(self, model: PairModel, target_margin: float = 0.0) -> None:
+        if target_margin < 0:
+            raise ValueError(f"target_margin: must be >= 0, got {target_margin!r}")
+        self.model = model
+        self.pre, self.threshold, self.binary = model.switches()
+        self._binary32 = self.binary.astype(np.int32)
+        self._cols = model.objective_columns().astype(np.int32)
+        lp = model.to_highs_lp()
+        lp.integrality_ = []
+        self.h = new_highs()
+        self.h.passModel(lp)
+        rows = model.target_rows.astype(np.int32)
+        if target_margin and len(rows):
+            a = model.arrays
+            self.h.changeRowsBounds(len(rows), rows, a["row_lo"][rows],
+                                    a["row_hi"][rows] - target_margin)  # fmt: skip
+
+    def pattern(self, seen: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+        """The binaries' values (0/1) of the piece that contains the measurements ``seen``
+        (what the policies of ``i`` and ``j`` see, ``(joint_state_dim,)`` each)."""
+        model = self.model
+        value_of: dict[int, float] = {}  # column -> its value at the measurement
+        for slot, agent in enumerate((model.i, model.j)):
+            cols = model.nets[agent]
+            layers = model.networks[agent].pre_activations(seen[slot])
+            for z_cols, z in zip([*cols.z, cols.v], layers, strict=True):
+                value_of.update(zip(z_cols.tolist(), z.tolist(), strict=True))
+        return np.array([value_of[int(col)] >= t
+                         for col, t in zip(self.pre, self.threshold, strict=True)],
+                        dtype=np.float64)  # fmt: skip
+
+    def solve(
+        self, pattern: NDArray[np.float64], c: NDArray[np.float64]
+    ) -> tuple[float, NDArray[np.float64] | None]:
+        """Minimise ``c . (p_j - p_i)`` over the linear piece of the binaries ``pattern``.
+
+        :return: the value and the point (all columns), or ``(inf, None)``: the piece is empty.
+        """
+        h, cost = self.h, self.model.direction_cost(c)
+        h.changeColsBounds(len(self._binary32), self._binary32, pattern, pattern)
+        h.changeColsCost(len(self._cols), self._cols, cost)
+        h.run()
+        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return np.inf, None
+        x = np.asarray(h.getSolution().col_value, dtype=np.float64)
+        x[self.binary] = pattern
+        return float(cost @ x[self._cols]), x
+
+    def polish(
+        self,
+        pattern: NDArray[np.float64],
+        c: NDArray[np.float64],
+        max_moves: int = POLISH_MOVES,
+    ) -> tuple[float, NDArray[np.float64] | None]:
+        """The best point of ``pattern``'s piece, then, while it improves, the best point of a
+        neighbouring piece (one binary flipped whose value sits on its threshold).
+
+        :return: the value and the point, or ``(inf, None)`` when the first piece is empty.
+        """
+        best, point = self.solve(pattern, c)
+        for _ in range(max_moves if point is not None else 0):
+            on_edge = np.nonzero(np.abs(point[self.pre] - self.threshold) <= _ON_THRESHOLD)[0]
+            for n in on_edge:
+                flipped = pattern.copy()
+                flipped[n] = 1.0 - flipped[n]
+                value, other = self.solve(flipped, c)
+                if value < best - 1e-9:
+                    best, point, pattern = value, other, flipped
+                    break
+            else:
+                break
+        return best, point
