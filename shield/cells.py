@@ -22,8 +22,9 @@ close within minutes) and buys little. This module bounds each agent on its own:
 * each round splits the nodes close to some direction's minimum (the wider of their two cells,
   along the dimension that matters most); children keep their parent's bounds where those are
   tighter. True members of the set (states stepped by the real policies into the target, from
-  sampling and a local search) bound every minimum from above; a node that cannot beat them in
-  any direction is dropped. The search stops at the time budget, when every offset is within
+  sampling, a local search and a walk over the linear pieces of the pair's exact model,
+  :class:`shield.pieces.PieceSearch`) bound every minimum from above; a node that cannot beat
+  them in any direction is dropped. The search stops at the time budget, when every offset is within
   ``gap`` of a member, or when the deciding cells are tiny.
 
 Every step of this is a relaxation, so the offsets are sound at every moment of the search; the

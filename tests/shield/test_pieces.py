@@ -1,0 +1,70 @@
+"""The local search over the linear pieces of a pair model (``shield.pieces``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rebar_env.geometry import unit_directions
+from shield.pieces import PieceSearch
+from shield.search import DirectionSolver
+
+from .test_search import _small_model
+
+
+def _rel_next(system, nets, x, model):
+    """``p'_j - p'_i`` of the model point ``x``, stepped by the real policies."""
+    s, y = x[model.s].reshape(2, -1), x[model.y[0]]
+    nxt = []
+    for agent in (0, 1):
+        u = np.clip(nets[agent](y[None])[0], system.u_low[agent], system.u_high[agent])
+        nxt.append(system.A[agent] @ s[agent] + system.B[agent] @ u + system.c[agent])
+    return nxt[1][:2] - nxt[0][:2]
+
+
+def _member_patterns(model, directions):
+    """Patterns of the pieces of sampled members of the set (one per direction that has one)."""
+    solver = DirectionSolver(model, {})
+    binary = solver.pieces.binary
+    out = []
+    for k, c in enumerate(directions):
+        if np.isfinite(solver.seed(c, seed=k)):
+            out.append((c, np.round(solver.pool_x[-1][binary])))
+    return out
+
+
+def test_pattern_of_a_point_is_its_piece():
+    """The pattern of a piece's own point is that piece (up to neurons on their threshold)."""
+    system, nets, model = _small_model()
+    pieces = PieceSearch(model)
+    cases = _member_patterns(model, unit_directions(8))
+    assert len(cases) >= 4
+    for c, pattern in cases:
+        value, x = pieces.solve(pattern, c)
+        assert x is not None
+        again = pieces.pattern([x[model.y[0]], x[model.y[0]]])
+        off_edge = np.abs(x[pieces.pre] - pieces.threshold) > 1e-6
+        assert np.array_equal(again[off_edge], pattern[off_edge])
+        assert pieces.solve(again, c)[0] <= value + 1e-7
+
+
+def test_target_margin_keeps_points_inside_the_target():
+    """With a margin, the points found lie that far inside the target under the real policies;
+    the shrunk target can only make the best value worse."""
+    system, nets, model = _small_model()
+    plain, shrunk = PieceSearch(model), PieceSearch(model, target_margin=0.05)
+    H, d = system.collision.H, system.collision.d
+    moved = 0
+    for c, pattern in _member_patterns(model, unit_directions(12)):
+        v0, x0 = plain.polish(pattern, c)
+        v1, x1 = shrunk.polish(pattern, c)
+        assert x0 is not None
+        assert np.all(H @ _rel_next(system, nets, x0, model) <= d + 1e-6)
+        if x1 is None:
+            continue
+        moved += 1
+        assert np.all(H @ _rel_next(system, nets, x1, model) <= d - 0.05 + 1e-6)
+        assert v1 >= plain.solve(np.round(x1[plain.binary]), c)[0] - 1e-7
+    assert moved >= 3
+    with pytest.raises(ValueError, match="target_margin"):
+        PieceSearch(model, target_margin=-1.0)
