@@ -186,6 +186,11 @@ def run(args: argparse.Namespace) -> int:
             a = "empty" if later["empty"] else ("unbounded" if p is None else f"{p.area:.3f}")
             print(f"{'':>8} step {k}: area {a}, inside collision set: {later['verified_safe']}")
     statuses = [st for e in data["pairs"] for step in e["steps"] for st in step["status"]]
+    if "time_limit" in statuses:
+        print(f"directions: {statuses.count('time_limit')} of {len(statuses)} MILPs stopped at "
+              "--time-limit; their offsets are dual bounds (sound, looser). For policies that "
+              "mostly look at their own agent, --method cells may be tighter in less time "
+              "(docs/verify.md)")  # fmt: skip
     if "implied" in statuses:
         print(f"directions: {statuses.count('implied')} of {len(statuses)} implied by their two "
               "neighbours' offsets, without a MILP (at most 1e-4 below the optimum)")  # fmt: skip
