@@ -442,11 +442,15 @@ class _Members:
         self.e: list[NDArray | None] = [None] * len(D)
 
     def offer(self, s: NDArray, e: NDArray) -> None:
-        """Keep the states of ``(s, e)`` that are members and beat the best of some direction."""
+        """Keep the states of ``(s, e)`` that are members and beat the best of some direction: true
+        states of X, errors within ``eps``, stepped by the real policies into the target."""
         if not len(s):
             return
-        rel, viol = _violation(self.system, self.networks, self.i, self.j, s, e, self.target)
-        ok = np.nonzero(viol <= 0.0)[0]
+        sys_ = self.system
+        valid = (np.all((s >= sys_.x_low) & (s <= sys_.x_high), axis=(1, 2))
+                 & np.all(np.abs(e) <= sys_.eps, axis=(1, 2)))  # fmt: skip
+        rel, viol = _violation(sys_, self.networks, self.i, self.j, s, e, self.target)
+        ok = np.nonzero(valid & (viol <= 0.0))[0]
         if not len(ok):
             return
         vals = rel[ok] @ self.D.T
@@ -467,7 +471,9 @@ class _Members:
             _, x = pieces.polish(pieces.pattern([y, y]), self.D[k])
             if x is None:
                 continue
-            s = x[model.s].reshape(1, n, -1)
+            # the LP meets its bounds to its tolerance: put the point exactly into X and the
+            # noise box before it is checked (a member must be a true state of X)
+            s = np.clip(x[model.s].reshape(1, n, -1), self.system.x_low, self.system.x_high)
             e = np.clip(x[model.y[0]].reshape(1, n, -1) - s, -self.system.eps, self.system.eps)
             self.offer(s, e)
 

@@ -145,3 +145,29 @@ def test_method_is_checked(vf_pair):
         verify_pair(system, nets, 0, 1, D, method="cells", _released_noise_bug=True)
     with pytest.raises(ValueError, match="time_limit"):
         verify_pair(system, nets, 0, 1, D, method="cells", time_limit=-1.0)
+
+
+def test_members_are_true_states_of_X_with_errors_within_eps():
+    """A state the policies take into the target is a member only if it lies in X and its
+    measurement error within ``eps`` (a point a hair outside, as an LP may return, is not)."""
+    from rebar_env.geometry import Polygon
+    from shield.cells import _Members
+
+    system = make_scenario("rvo-pair-si").system
+    zero = ReLUNetwork((np.zeros((3, 8)), np.zeros((2, 3))), (np.ones(3), np.zeros(2)))
+    D = unit_directions(4)
+    members = _Members(system, [zero, zero], 0, 1, D, Polygon(system.collision.H,
+                                                                 system.collision.d))  # fmt: skip
+    s = np.zeros((1, 2, 4))
+    s[0, 0, :2] = system.x_high[0, :2]  # agent 0 in a corner of X
+    s[0, 1, :2] = system.x_high[1, :2] - 0.5  # agent 1 inside the collision box of it
+    e = np.zeros_like(s)
+    outside = s.copy()
+    outside[0, 0, 0] += 1e-9
+    too_noisy = e.copy()
+    too_noisy[0, 1, 0] = system.eps[1, 0] * (1 + 1e-9)
+    members.offer(outside, e)
+    members.offer(s, too_noisy)
+    assert np.all(np.isinf(members.value))
+    members.offer(s, e)
+    np.testing.assert_allclose(members.value, D @ (s[0, 1, :2] - s[0, 0, :2]))
