@@ -149,8 +149,10 @@ def main(argv=None) -> int:
     print(f"{'case':<6} {'ours s':>8} {'gurobi s':>9} {'ratio':>7} {'binaries':>9} {'max|err|':>9}")
     for name, r in rows.items():
         err = r.get("max_abs_error_vs_reference")
+        binaries = ("-" if r.get("method") == "cells"  # the cell search has no MILP binaries
+                    else f"{r['binaries_interval']}->{r['binaries']}")  # fmt: skip
         print(f"{name:<6} {r['seconds']:8.2f} {r['gurobi_seconds_on_2_core_machine']:9.1f} "
-              f"{r['ratio_to_gurobi']:7.3f} {r['binaries_interval']:>4}->{r['binaries']:<4} "
+              f"{r['ratio_to_gurobi']:7.3f} {binaries:>9} "
               f"{'-' if err is None else f'{err:.1e}':>9}")  # fmt: skip
         if "area" in r:
             print(f"       cells: area {r['area']} (trivial box {r['trivial_area']}), gap to the "
