@@ -1,0 +1,184 @@
+"""The reference pairs' MILPs in other solvers: how much of the verifier's time is HiGHS.
+
+Usage: python benchmarks/bench_solvers.py [--cases si,di] [--json PATH]
+
+Runs ``verify_pair`` on a reference pair in one process and writes every direction's MILP, as
+HiGHS is about to solve it (our model, its cost and its starting point), to an MPS file. Then
+solves each file, one thread, with HiGHS and our options, and with SCIP (``pyscipopt``) and
+Gurobi (``gurobipy``) when they are installed (neither is a dependency: ``pip install pyscipopt
+gurobipy``; gurobipy's size-limited license covers these models), the solvers taking turns on
+each file. Prints the seconds, the nodes and the largest difference of the dual bounds from
+HiGHS's. The verifier itself only uses HiGHS; this measures what another solver would change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import shield.search as search  # noqa: E402
+from rebar_env.scenarios import make_scenario  # noqa: E402
+from shield.highs import new_highs  # noqa: E402
+from shield.network import load_network  # noqa: E402
+from shield.rebar import HIGHS_MIP_OPTIONS, MIP_ABS_GAP, MIP_REL_GAP, verify_pair  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "reference"
+CASES = {"si": ("single_integrator_epoch19", "rvo-pair-si"),
+         "di": ("double_integrator_epoch15", "rvo-pair-di")}  # fmt: skip
+
+
+def export_milps(case: str, folder: Path) -> list[tuple[Path, np.ndarray]]:
+    """Every MILP of the reference pair's step as ``(mps file, starting point)``."""
+    ref = json.loads((SHARED / "rbpoa-reference.json").read_text())
+    name, scenario = CASES[case]
+    c = ref["cases"][name]
+    system = make_scenario(scenario).system
+    nets = [load_network(SHARED / p) for p in c["policies"]]
+    files: list[tuple[Path, np.ndarray]] = []
+    solve = search.DirectionSolver.solve
+
+    def recording_solve(self, direction):
+        h, start = self.h, {}
+        set_solution, run = h.setSolution, h.run
+
+        def keep(n, idx, values):
+            start["x"] = np.asarray(values, dtype=np.float64)
+            return set_solution(n, idx, values)
+
+        def write_then_run():
+            path = folder / f"{case}_{len(files):02d}.mps"
+            h.writeModel(str(path))
+            files.append((path, start.get("x", np.zeros(0))))
+            return run()
+
+        h.setSolution, h.run = keep, write_then_run
+        try:
+            return solve(self, direction)
+        finally:
+            h.setSolution, h.run = set_solution, run
+
+    search.DirectionSolver.solve = recording_solve
+    try:
+        verify_pair(system, nets, 0, 1, np.asarray(c["directions"]), next_state_in_domain=True)
+    finally:
+        search.DirectionSolver.solve = solve
+    return files
+
+
+def solve_highs(path: Path, x: np.ndarray) -> tuple[float, int, float]:
+    h = new_highs(**HIGHS_MIP_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP)
+    h.readModel(str(path))
+    if len(x):
+        h.setSolution(len(x), np.arange(len(x), dtype=np.int32), x)
+    t = time.perf_counter()
+    h.run()
+    info = h.getInfo()
+    return time.perf_counter() - t, int(info.mip_node_count), float(info.mip_dual_bound)
+
+
+def solve_scip(path: Path, x: np.ndarray) -> tuple[float, int, float]:
+    import pyscipopt
+
+    m = pyscipopt.Model()
+    m.hideOutput()
+    m.readProblem(str(path))
+    m.setParam("limits/gap", MIP_REL_GAP)
+    m.setParam("limits/absgap", MIP_ABS_GAP)
+    m.setParam("parallel/maxnthreads", 1)
+    if len(x):
+        sol = m.createSol()
+        for v in m.getVars():
+            if v.name[1:].isdigit():
+                m.setSolVal(sol, v, x[int(v.name[1:])])
+        m.addSol(sol, free=True)
+    t = time.perf_counter()
+    m.optimize()
+    return time.perf_counter() - t, int(m.getNNodes()), float(m.getDualbound())
+
+
+_GUROBI_ENV = None
+
+
+def solve_gurobi(path: Path, x: np.ndarray) -> tuple[float, int, float]:
+    import gurobipy as gp
+
+    global _GUROBI_ENV
+    if _GUROBI_ENV is None:
+        _GUROBI_ENV = gp.Env(empty=True)
+        _GUROBI_ENV.setParam("OutputFlag", 0)
+        _GUROBI_ENV.setParam("Threads", 1)
+        _GUROBI_ENV.start()
+    m = gp.read(str(path), _GUROBI_ENV)
+    m.setParam("MIPGap", MIP_REL_GAP)
+    m.setParam("MIPGapAbs", MIP_ABS_GAP)
+    if len(x):
+        for v in m.getVars():
+            if v.VarName[1:].isdigit():  # HiGHS names columns c0, c1, ...
+                v.Start = x[int(v.VarName[1:])]
+    t = time.perf_counter()
+    m.optimize()
+    return time.perf_counter() - t, int(m.NodeCount), float(m.ObjBound)
+
+
+def _available() -> dict:
+    solvers = {"highs": solve_highs}
+    for name, module, fn in (("scip", "pyscipopt", solve_scip),
+                             ("gurobi", "gurobipy", solve_gurobi)):  # fmt: skip
+        try:
+            __import__(module)
+        except ImportError:
+            print(f"{name}: {module} is not installed, skipped")
+            continue
+        solvers[name] = fn
+    return solvers
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cases", default="si,di", help="comma list of si, di")
+    p.add_argument("--json", default=None, help="write the figures here")
+    args = p.parse_args(argv)
+    solvers = _available()
+    print(f"load average before: {os.getloadavg()}")
+    results: dict = {}
+    for case in args.cases.split(","):
+        with tempfile.TemporaryDirectory() as tmp:
+            files = export_milps(case, Path(tmp))
+            rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0} for name in solvers}
+            for k, (path, x) in enumerate(files):
+                names = list(solvers) if k % 2 == 0 else list(solvers)[::-1]  # take turns
+                bounds = {}
+                for name in names:
+                    seconds, nodes, bound = solvers[name](path, x)
+                    rows[name]["seconds"] += seconds
+                    rows[name]["nodes"] += nodes
+                    bounds[name] = bound
+                for name in solvers:
+                    diff = abs(bounds[name] - bounds["highs"])
+                    rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
+        results[case] = {"milps": len(files), **rows}
+        print(f"{case}: {len(files)} MILPs (one thread each)")
+        for name, r in rows.items():
+            ratio = r["seconds"] / rows["highs"]["seconds"]
+            print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS)  "
+                  f"nodes {r['nodes']:>7}  "
+                  f"max |bound - HiGHS| {r['max_bound_diff']:.1e}")  # fmt: skip
+    print(f"load average after: {os.getloadavg()}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": os.uname().nodename,
+                                               "results": results}, indent=2))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
