@@ -55,7 +55,7 @@ from shield.milp import (
 )
 from shield.network import ReLUNetwork
 from shield.pieces import PieceSearch
-from shield.rbpua import sample_states
+from shield.rbpua import closed_loop_step, sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
 
@@ -411,15 +411,9 @@ def _violation(
     """Step true states ``s`` measured with errors ``e`` (``(n, N, nx)`` each, ``|e| <= eps``) by
     the real policies and dynamics; return ``Δ = p_j - p_i`` and how far the next relative
     position is outside ``target`` (``0``: the state is a member of the set)."""
-    n, nx = len(s), system.state_dim
-    y = system.clip_state(s + e).reshape(n, -1)
-    flat = s.reshape(n, -1)
-    nxt = []
-    for a in (i, j):
-        u = np.clip(networks[a](y), system.u_low[a], system.u_high[a])
-        nxt.append((flat[:, a * nx : (a + 1) * nx] @ system.A[a].T + u @ system.B[a].T
-                    + system.c[a])[:, :2])  # fmt: skip
-    rel_next = nxt[1] - nxt[0]
+    y = system.clip_state(s + e).reshape(len(s), -1)
+    nxt = closed_loop_step(system, networks, s, [y, y], (i, j))
+    rel_next = nxt[:, 1, :2] - nxt[:, 0, :2]
     viol = np.maximum(0.0, np.max(rel_next @ target.H.T - target.d, axis=1))
     return s[:, j, :2] - s[:, i, :2], viol
 

@@ -107,13 +107,14 @@ def closed_loop_step(
     measurements: Sequence[NDArray[np.float64]],
     agents: Sequence[int],
 ) -> NDArray[np.float64]:
-    """Next states of ``agents`` (``(n, len(agents), 4)``) from true joint states ``s`` (``(n, N,
-    4)``), each agent's policy seeing its own row of ``measurements[k]`` (``(n, N * 4)``)."""
-    flat = s.reshape(s.shape[0], -1)
-    out = np.empty((s.shape[0], len(agents), system.state_dim))
+    """Next states of ``agents`` (``(n, len(agents), nx)``) from true joint states ``s`` (``(n, N,
+    nx)``), the policy of ``agents[k]`` seeing ``measurements[k]`` (``(n, N * nx)``)."""
+    flat, nx = s.reshape(s.shape[0], -1), system.state_dim
+    out = np.empty((s.shape[0], len(agents), nx))
     for k, a in enumerate(agents):
         u = np.clip(networks[a](measurements[k]), system.u_low[a], system.u_high[a])
-        out[:, k] = flat[:, a * 4 : a * 4 + 4] @ system.A[a].T + u @ system.B[a].T + system.c[a]
+        out[:, k] = (flat[:, a * nx : (a + 1) * nx] @ system.A[a].T + u @ system.B[a].T
+                     + system.c[a])  # fmt: skip
     return out
 
 
