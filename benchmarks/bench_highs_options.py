@@ -3,13 +3,13 @@
     .venv/bin/python benchmarks/bench_highs_options.py [--cases si,di] [--repeats 1]
         [--workers 2] [--sets current,-pool,-restart,...] [--json PATH]
 
-Each set is :data:`shield.rebar.HIGHS_MIP_OPTIONS` with some options removed (back to HiGHS's
-default): ``current`` all of them, ``-pool`` without the cut-pool limit, ``-restart`` with
+Each set is :data:`shield.verify.options.HIGHS_MIP_OPTIONS` with some options removed (back to
+HiGHS's default): ``current`` all of them, ``-pool`` without the cut-pool limit, ``-restart`` with
 restarts allowed, ``-pool-restart`` both (the options before the cut-pool limit), ``-nodecuts``
 with cut separation below the root, ``-rinsrens`` with the RINS and RENS heuristics,
 ``defaults`` none of them. Every set solves the same 40 MILPs per pair
-(:func:`shield.rebar.verify_pair`, the reference setup, ``--workers`` processes); the repeats are
-interleaved over the sets so a change of load hits all of them. Printed per case and set: the
+(:func:`shield.verify.rebar.verify_pair`, the reference setup, ``--workers`` processes); the repeats
+are interleaved over the sets so a change of load hits all of them. Printed per case and set: the
 median seconds, the ratio to the first set, the branch-and-bound nodes and the largest
 ``|offset - reference|`` (every set must reproduce the reference: options only change the
 search, the offsets are MIP dual bounds). The load average is printed before and after.
@@ -32,9 +32,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench_verify import CASES, SHARED  # noqa: E402  (the same reference cases)
 
-import shield.rebar as rebar  # noqa: E402
+import shield.verify.options as options  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.network import load_network  # noqa: E402
+from shield.verify.rebar import verify_pair  # noqa: E402
 
 DROPPED = {
     "current": (),
@@ -43,7 +44,7 @@ DROPPED = {
     "-pool-restart": ("mip_pool_soft_limit", "mip_allow_restart"),
     "-nodecuts": ("mip_allow_cut_separation_at_nodes",),
     "-rinsrens": ("mip_heuristic_run_rins", "mip_heuristic_run_rens"),
-    "defaults": tuple(rebar.HIGHS_MIP_OPTIONS),
+    "defaults": tuple(options.HIGHS_MIP_OPTIONS),
 }
 """Option set name -> the options of ``HIGHS_MIP_OPTIONS`` it leaves at HiGHS's defaults."""
 
@@ -54,21 +55,21 @@ def _run(case: str, dropped: tuple[str, ...], workers: int, ref: dict) -> dict:
     system = make_scenario(scenario).system
     nets = [load_network(SHARED / q) for q in c["policies"]]
     D, ref_min = np.asarray(c["directions"]), np.asarray(c["min"])
-    kept = dict(rebar.HIGHS_MIP_OPTIONS)
+    kept = dict(options.HIGHS_MIP_OPTIONS)
     try:
         for key in dropped:
-            rebar.HIGHS_MIP_OPTIONS.pop(key)
+            options.HIGHS_MIP_OPTIONS.pop(key)
         start = time.perf_counter()
-        res = rebar.verify_pair(system, nets, 0, 1, D, next_state_in_domain=True, workers=workers)
+        res = verify_pair(system, nets, 0, 1, D, next_state_in_domain=True, workers=workers)
         seconds = time.perf_counter() - start
     finally:
-        rebar.HIGHS_MIP_OPTIONS.clear()
-        rebar.HIGHS_MIP_OPTIONS.update(kept)
+        options.HIGHS_MIP_OPTIONS.clear()
+        options.HIGHS_MIP_OPTIONS.update(kept)
     step = res.steps[0]
     offsets = np.asarray(step.offsets, dtype=float)
     return {
         "seconds": seconds,
-        "nodes": int(np.sum(step.nodes)),
+        "nodes": int(np.sum(step.profile.nodes)),
         "max_abs_error_vs_reference": float(np.max(np.abs(offsets - ref_min))),
         "max_offset_minus_reference": float(np.max(offsets - ref_min)),
     }
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
            or r["max_offset_minus_reference"] > 0]  # fmt: skip
     if args.json:
         Path(args.json).write_text(json.dumps({
-            "options": rebar.HIGHS_MIP_OPTIONS, "load_before": load_before,
+            "options": options.HIGHS_MIP_OPTIONS, "load_before": load_before,
             "load_after": load_after, "workers": args.workers, "rows": rows,
         }, indent=1))  # fmt: skip
     if bad:

@@ -20,11 +20,17 @@ import numpy as np
 
 import rebar_env
 from rebar_env import Polygon, make_scenario, unit_directions
-from shield.certificate import build_certificate, write_certificate
+from shield.certificate import (
+    PairEntry,
+    PairSets,
+    StepEntry,
+    build_certificate,
+    step_verified_safe,
+    write_certificate,
+)
 from shield.network import ReLUNetwork, save_network
-from shield.online import OnlineChecker, PairSets
-from shield.rebar import step_verified_safe
-from shield.wrapper import ShieldWrapper
+from shield.runtime.online import OnlineChecker
+from shield.runtime.wrapper import ShieldWrapper
 
 
 def _checker(n_agents: int, directions: int = 40) -> tuple[OnlineChecker, object]:
@@ -102,12 +108,8 @@ def synthetic_certificate(n_agents: int, folder: str, directions: int = 40) -> s
     dirs = unit_directions(directions)
     offs = Polygon.box(2.5).support(dirs).tolist()
     safe = step_verified_safe(system.collision, dirs, offs, False)
-    step = {"directions": dirs.tolist(), "offsets": offs, "empty": False,
-            "status": ["optimal"] * directions, "verified_safe": safe}  # fmt: skip
-    pairs = [
-        {"agents": [i, j], "steps": [step], "seconds": 0.0, "verified_safe": safe}
-        for i, j in system.pairs
-    ]
+    step = StepEntry(dirs, tuple(offs), False, ("optimal",) * directions, safe)
+    pairs = [PairEntry((i, j), (step,), 0.0, safe) for i, j in system.pairs]
     out = os.path.join(folder, "certificate.json")
     write_certificate(out, build_certificate(system, nets, paths, dirs, pairs))
     return out

@@ -11,7 +11,7 @@ scaling scenario: ``make_scenario("vector-field-10", n_agents=N)``; one hidden l
 
 * **per pair** -- every pair when there are at most ``--subset`` pairs, else a fixed random subset
   of ``--subset`` pairs (seed 0, listed in the JSON); seconds per pair are the pairs' own
-  ``seconds`` (one process, :func:`shield.rebar.verify_pair`'s wall time), median and range;
+  ``seconds`` (one process, :func:`shield.verify.rebar.verify_pair`'s wall time), median and range;
   the total for all ``N (N - 1) / 2`` pairs is *measured* when every pair ran and otherwise
   *extrapolated* as ``median x pairs`` (labelled ``"total_kind": "extrapolated"``);
 * **speed-up** -- on the pairs of ``--speedup-agents`` agents, the wall time of one process
@@ -49,13 +49,9 @@ sys.path.insert(0, str(ROOT))
 
 from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
+from shield.certificate import strip_timings  # noqa: E402
 from shield.network import load_network  # noqa: E402
-from shield.parallel import (  # noqa: E402
-    VerifyOptions,
-    run_verification,
-    strip_timings,
-    verifier_source_hash,
-)
+from shield.verify import VerifyOptions, run_verification, verifier_source_hash  # noqa: E402
 
 
 def _ints(text: str) -> list[int]:
@@ -104,7 +100,7 @@ def _verify(system, nets, paths, D, pairs, backend: str, workers: int, tmp: Path
     rep = run_verification(system, nets, paths, D, out, pairs=pairs, options=VerifyOptions(),
                            backend=backend, workers=workers, cache=None)  # fmt: skip
     wall = time.perf_counter() - t0
-    return wall, rep.certificate
+    return wall, rep.certificate.to_dict()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,11 +26,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import shield.search as search  # noqa: E402
+import shield.verify.search as search  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.highs import new_highs  # noqa: E402
 from shield.network import load_network  # noqa: E402
-from shield.rebar import HIGHS_MIP_OPTIONS, MIP_ABS_GAP, MIP_REL_GAP, verify_pair  # noqa: E402
+from shield.verify.options import HIGHS_MIP_OPTIONS, MIP_ABS_GAP, MIP_REL_GAP  # noqa: E402
+from shield.verify.rebar import verify_pair  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "reference"
 CASES = {"si": ("single_integrator_epoch19", "rvo-pair-si"),

@@ -6,8 +6,8 @@
 Cases: ``si``/``di`` are the reference pairs of ``shared/reference/rbpoa-reference.json`` (their
 own 40 directions, one step, ``next_state_in_domain`` on as in the reference setup); ``vf`` is the
 pair (0, 1) of ``vector-field-10`` with the shared potential-field policies (``--directions``
-directions, default setup). Each case runs :func:`shield.rebar.verify_pair` ``--repeats`` times
-and prints the median seconds, the reference's ``gurobi_seconds_on_2_core_machine`` and the
+directions, default setup). Each case runs :func:`shield.verify.rebar.verify_pair` ``--repeats``
+times and prints the median seconds, the reference's ``gurobi_seconds_on_2_core_machine`` and the
 ratio, the largest ``|offset - reference|`` and ``offset - reference`` (reference cases), the
 binaries (interval -> after OBBT), and the profile of the median run (OBBT, MILP wall time, sum
 of per-direction MILP seconds, nodes). The machine load (``os.getloadavg``) is printed and saved
@@ -36,8 +36,8 @@ sys.path.insert(0, str(ROOT))
 from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.network import load_network  # noqa: E402
-from shield.rbpua import one_step_reach  # noqa: E402
-from shield.rebar import verify_pair  # noqa: E402
+from shield.verify.rbpua import one_step_reach  # noqa: E402
+from shield.verify.rebar import verify_pair  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "reference"
 CASES = {
@@ -49,7 +49,7 @@ VF_GUROBI_SECONDS = 33 * 60.0
 
 
 def _profile(res) -> dict:
-    st = res.steps[0]
+    st = res.steps[0].profile
     t = np.asarray(st.seconds_milp)
     return {
         "seconds": round(res.seconds, 3),
@@ -62,7 +62,7 @@ def _profile(res) -> dict:
         "binaries_interval": st.binaries_interval,
         "binaries": st.binaries,
         "obbt_lps": st.obbt_lps,
-        "directions": len(st.offsets),
+        "directions": len(res.steps[0].offsets),
         "verified_safe": res.verified_safe,
     }
 
@@ -95,9 +95,9 @@ def _run_case(name: str, args, ref: dict) -> dict:
     row["ratio_to_gurobi"] = round(row["seconds"] / gurobi, 4)
     row["method"] = args.method
     st = med.steps[0]
-    if st.members_min is not None and not st.empty:
+    if st.profile.members_min is not None and not st.empty:
         off = np.array(st.offsets, float)
-        members = np.array([np.inf if m is None else m for m in st.members_min])
+        members = np.array([np.inf if m is None else m for m in st.profile.members_min])
         gap = members - off
         row["area"] = round(st.polygon.area, 3)
         reach = one_step_reach(system, 0) + one_step_reach(system, 1)

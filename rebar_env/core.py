@@ -171,21 +171,11 @@ class BatchedCore:
         self._by_j = np.argsort(self._pair_j, kind="stable")
         self._i_agents, self._i_starts = np.unique(self._pair_i, return_index=True)
         self._j_agents, self._j_starts = np.unique(self._pair_j[self._by_j], return_index=True)
-        self._homogeneous = bool(
-            np.all(sys_.A == sys_.A[0])
-            and np.all(sys_.B == sys_.B[0])
-            and np.all(sys_.c == sys_.c[0])
-        )
         self._H = [(float(h0), float(h1)) for h0, h1 in sys_.collision.H]
         self._d = [float(v) for v in sys_.collision.d]
-        self._At = sys_.A[0].T.copy()
-        self._Bt = sys_.B[0].T.copy()
-        self._c = sys_.c.copy()
-        self._has_c = bool(np.any(sys_.c != 0))
         self._eps = sys_.eps
         self._has_noise = bool(np.any(sys_.eps > 0))
         self._x_low, self._x_high = sys_.x_low, sys_.x_high
-        self._u_low, self._u_high = sys_.u_low, sys_.u_high
 
         b = self.batch_size
         self.state = np.zeros((b, n, 4))
@@ -313,18 +303,9 @@ class BatchedCore:
 
     # -- the step -----------------------------------------------------------------------------
     def next_state(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Exact ``A x + B u + c`` for states ``(b, N, 4)`` and clipped controls ``(b, N, 2)``.
-
-        Same maths as :meth:`MultiAgentSystem.step`, with a fast path when every agent has the
-        same dynamics.
-        """
-        if self._homogeneous:
-            nxt = x @ self._At
-            nxt += u @ self._Bt
-            if self._has_c:
-                nxt += self._c
-            return nxt
-        return self.system.step(x, u)
+        """Exact ``A x + B u + c`` for states ``(b, N, 4)`` and clipped controls ``(b, N, 2)``:
+        :meth:`MultiAgentSystem.step`, the one dynamics step."""
+        return self.system.step(x, u, clipped=True)
 
     def step(
         self, actions: ArrayLike
@@ -375,9 +356,8 @@ class BatchedCore:
         dict[str, NDArray[Any]],
     ]:
         """:meth:`step` without input checks: ``u`` is a finite float64 ``(B, N, 2)`` array."""
-        u = np.minimum(u, self._u_high)  # == system.clip_control(u), without np.clip's overhead
-        np.maximum(u, self._u_low, out=u)
-        x = self.next_state(self.state, u)
+        u = self.system.clip_control(u)
+        x = self.system.step(self.state, u, clipped=True)
         self.state = x
         self.last_control = u
         self.measured = self._measure(x)

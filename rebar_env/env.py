@@ -287,13 +287,17 @@ class RebarParallelEnv(ParallelEnv):
         """
         if not self.agents:
             raise RuntimeError("step: the episode has ended (or never started); call reset()")
-        return self._step_controls(self._controls(actions))
+        return self.step_array(self.action_array(actions))
 
-    def _controls(self, actions: dict[str, Any]) -> NDArray[np.float64]:
-        """The validated controls of ``actions``, ``(1, N, 2)`` in agent order (the env's own
-        buffer: the next call overwrites it). The one place that checks actions; the shield
-        wrapper calls it to raise these errors.
+    # -- the array level (for wrappers that hold the controls as an array) --------------------
+    def action_array(self, actions: dict[str, Any]) -> NDArray[np.float64]:
+        """The validated controls of an action dict, ``(1, N, 2)`` float64 in agent order.
 
+        The one place that checks actions (:meth:`step` calls it; a wrapper that builds its own
+        array calls it to raise the same errors). The result is the env's own buffer, which the
+        next call overwrites: copy it to keep it.
+
+        :param actions: one control ``(2,)`` per agent.
         :raises ValueError: a missing or unknown agent, a wrong shape, NaN or inf (naming it).
         """
         buf = self._action_buf
@@ -324,12 +328,18 @@ class RebarParallelEnv(ParallelEnv):
             )
         return buf
 
-    def _step_controls(
-        self, controls: NDArray[np.float64]
-    ) -> StepReturn:
-        """:meth:`step` without its input checks, for callers that hold the controls as an
-        array already (the shield wrapper): ``controls`` is a finite float64 ``(1, N, 2)`` array
-        in agent order, and the episode is running. Not copied or kept."""
+    def step_array(self, controls: NDArray[np.float64]) -> StepReturn:
+        """:meth:`step` from an array of controls, without :meth:`action_array`'s checks.
+
+        For callers that validated the controls already (the runtime shield checks a learner's
+        proposals and applies clipped proposals or backup actions). The contract: ``controls``
+        is a finite float64 ``(1, N, 2)`` array in agent order and the episode is running
+        (``agents`` is not empty); it is neither copied nor kept. Anything else is undefined:
+        use :meth:`step`.
+
+        :param controls: the controls; clipped to U before use, like :meth:`step`'s.
+        :return: the same five dicts as :meth:`step`.
+        """
         obs, rew, term, trunc, _ = self.core._advance(controls)
         agents = self.agents
         observations = dict(zip(agents, obs[0], strict=True))
@@ -392,8 +402,27 @@ class RebarParallelEnv(ParallelEnv):
 
     @property
     def measured_state(self) -> NDArray[np.float64]:
-        """The current measurement(s) ``(M, N, 4)``, ``M = 1`` shared or ``N`` independent."""
+        """The current measurement(s) ``(M, N, 4)``, ``M = 1`` shared or ``N`` independent (a
+        copy)."""
         return self.core.measured[0].copy()
+
+    @property
+    def measurement(self) -> NDArray[np.float64]:
+        """The current measurement(s) ``(M, N, 4)`` float64 as a read-only view, without a copy
+        (the core replaces its arrays at every step, so a view kept from an earlier step keeps
+        that step's values). ``M = 1`` shared or ``N`` independent; the observations are these
+        values rounded to float32."""
+        view = self.core.measured[0]
+        view.flags.writeable = False
+        return view
+
+    @property
+    def pair_collisions(self) -> NDArray[np.bool_]:
+        """Per pair (in :attr:`MultiAgentSystem.pairs` order), whether its relative position is in
+        the collision set at the current state: ``(P,)`` bool, a read-only view."""
+        view = self.core.pair_collided[0]
+        view.flags.writeable = False
+        return view
 
     def __repr__(self) -> str:
         return (

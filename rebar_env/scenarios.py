@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.fields import field_positions
 from rebar_env.system import (
     MultiAgentSystem,
     double_integrator,
@@ -119,16 +120,6 @@ def _rvo_pair(dynamics: str, **kw: Any) -> Scenario:
     )
 
 
-def _field_positions(starts: NDArray[np.float64], steps: int) -> NDArray[np.float64]:
-    """Noise-free single-integrator rollout of the vector-field expert: where it takes agents."""
-    from rebar_env.experts.vector_field import vector_field  # lazy: experts import this module
-
-    p = np.array(starts, dtype=np.float64)
-    for _ in range(int(steps)):
-        p = p + vector_field(p)
-    return p
-
-
 def _vector_field(n_agents: int = 10, **kw: Any) -> Scenario:
     # The field steers every agent around the obstacle and fans it out by ~4-7 in |y|, so a single
     # column at x = -8 (y spacing 1.33 < collision box 1 + noise) collides at the start and leaves
@@ -162,7 +153,7 @@ def _vector_field(n_agents: int = 10, **kw: Any) -> Scenario:
         system=system,
         start_positions=starts,
         start_jitter=kw.pop("start_jitter", 0.3),
-        goals=kw.pop("goals", _field_positions(starts, max_steps)),
+        goals=kw.pop("goals", field_positions(starts, max_steps)),
         goal_radius=kw.pop("goal_radius", 1.0),
         expert="vector_field",
         max_steps=max_steps,
@@ -199,7 +190,7 @@ def _static_obstacle(**kw: Any) -> Scenario:
     pinned["eps"][1] = 0.0
     system = replace(system, **pinned)
     max_steps = int(kw.pop("max_steps", 19))
-    goals = _field_positions(starts[:1], max_steps)
+    goals = field_positions(starts[:1], max_steps)
     return Scenario(
         name="static-obstacle",
         system=system,

@@ -154,6 +154,12 @@ class MultiAgentSystem:
         if len(names) != n:
             raise ValueError(f"dynamics_names: expected {n} names, got {len(names)}")
         object.__setattr__(self, "dynamics_names", names)
+        # identical agents (the usual case): one matrix product per step instead of einsums
+        same = all(np.array_equal(m[0], m[k]) for m in (self.A, self.B, self.c) for k in range(n))
+        shared = (self.A[0].T.copy(), self.B[0].T.copy(), self.c[0].copy()) if same else None
+        object.__setattr__(self, "_shared_dynamics", shared)
+        object.__setattr__(self, "_pair_index", np.triu_indices(n, k=1))
+        object.__setattr__(self, "_has_c", bool(np.any(self.c != 0)))
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -238,18 +244,37 @@ class MultiAgentSystem:
         return [(i, j) for i in range(self.n_agents) for j in range(i + 1, self.n_agents)]
 
     # -- batched maths (shapes (..., N, 4) / (..., N, 2)) -------------------------------------
-    def step(self, x: NDArray, u: NDArray) -> NDArray[np.float64]:
-        """Exact next states ``A x + B clip(u, U) + c`` for arrays of shape ``(..., N, 4)``."""
-        u = self.clip_control(u)
-        return (
-            np.einsum("nij,...nj->...ni", self.A, x)
-            + np.einsum("nij,...nj->...ni", self.B, u)
-            + self.c
-        )
+    def step(self, x: NDArray, u: NDArray, *, clipped: bool = False) -> NDArray[np.float64]:
+        """Exact next states ``A x + B clip(u, U) + c`` for arrays of shape ``(..., N, 4)``.
+
+        The one closed-loop dynamics step of the package: the environment's core and the runtime
+        shield's predictions call it (the shield's compiled accept test is checked against it).
+        Identical agents take one matrix product (``x @ A^T + u @ B^T + c``), others an einsum.
+
+        :param x: states ``(..., N, 4)``.
+        :param u: controls ``(..., N, 2)``.
+        :param clipped: ``u`` is already in U (skips the clip); otherwise it is clipped.
+        """
+        if not clipped:
+            u = self.clip_control(u)
+        shared = self._shared_dynamics  # type: ignore[attr-defined]
+        if shared is None:
+            return (
+                np.einsum("nij,...nj->...ni", self.A, x)
+                + np.einsum("nij,...nj->...ni", self.B, u)
+                + self.c
+            )
+        a_t, b_t, c = shared
+        nxt = x @ a_t
+        nxt += u @ b_t
+        if self._has_c:  # type: ignore[attr-defined]
+            nxt += c
+        return nxt
 
     def clip_control(self, u: NDArray) -> NDArray[np.float64]:
-        """Clip controls of shape ``(..., N, 2)`` to the box U of each agent."""
-        return np.clip(u, self.u_low, self.u_high)
+        """Clip controls of shape ``(..., N, 2)`` to the box U of each agent (a new array)."""
+        u = np.minimum(u, self.u_high)  # == np.clip for u without NaN, without its overhead
+        return np.maximum(u, self.u_low, out=u)
 
     def clip_state(self, x: NDArray) -> NDArray[np.float64]:
         """Clip states of shape ``(..., N, 4)`` to the domain X."""
@@ -275,9 +300,8 @@ class MultiAgentSystem:
 
     @property
     def pair_index(self) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """The pair list as two index arrays ``(i, j)``."""
-        i, j = np.triu_indices(self.n_agents, k=1)
-        return i, j
+        """The pair list as two index arrays ``(i, j)`` (computed once; do not modify them)."""
+        return self._pair_index  # type: ignore[attr-defined]
 
     # -- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict:

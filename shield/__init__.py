@@ -1,57 +1,63 @@
-"""The proof side of rebar-env: policies as ReLU networks, the ReBAR verifier and certificates.
+"""The proof side of rebar-env: the offline verifier and the runtime shield, joined by certificates.
 
-Sub-modules: :mod:`shield.network` (policy files), :mod:`shield.bounds` (interval and LP bounds),
-:mod:`shield.milp` (the pair MILP), :mod:`shield.cells` and :mod:`shield.crown` (the cell bound,
-``method="cells"``), :mod:`shield.rebar` (RBPOAs, ``verify_pair``/``verify_system``),
-:mod:`shield.certificate` (the certificate file), :mod:`shield.parallel` (ReBAR-MA: all pairs
-in parallel, resume, cache), :mod:`shield.rbpua` (sampled under-approximations)
-and :mod:`shield.plot` (figures); the online check (:mod:`shield.online`) and the runtime
-shield (:mod:`shield.wrapper`), whose per-step hot path is compiled (:mod:`shield.kernels`,
-numba; imported when a checker or wrapper is first built).
+Two rooms and the contract between them:
+
+* :mod:`shield.verify` -- offline: the pair MILP and its bounds, the cell bound, ReBAR /
+  ReBAR-MA (:func:`verify_pair`, :func:`run_verification`: every pair in parallel, resume, cache);
+* :mod:`shield.runtime` -- online: the certificate check (:class:`OnlineChecker`) and the
+  PettingZoo wrapper that flags or overrides actions (:class:`ShieldWrapper`);
+* :mod:`shield.certificate` -- the typed, versioned file one writes and the other reads.
+
+Shared by both: :mod:`shield.network` (policy files), :mod:`shield.highs` (a silent HiGHS),
+:mod:`shield.errors` and :mod:`shield.plot` (figures). The names below are imported on first use,
+so ``import shield`` is cheap and importing one room does not load the other.
 """
 
-from shield.certificate import (
-    Certificate,
-    build_certificate,
-    check_policies,
-    load_certificate,
-    write_certificate,
-)
-from shield.network import ReLUNetwork, load_network, save_network
-from shield.online import CheckResult, OnlineChecker, PairSets
-from shield.parallel import (
-    PairCache,
-    RunReport,
-    VerifyOptions,
-    parse_pairs,
-    run_verification,
-    verify_pairs,
-)
-from shield.rebar import PairResult, StepResult, VerificationError, verify_pair, verify_system
-from shield.wrapper import ShieldWrapper
+from __future__ import annotations
 
-__all__ = [
-    "Certificate",
-    "CheckResult",
-    "OnlineChecker",
-    "PairSets",
-    "ShieldWrapper",
-    "PairCache",
-    "PairResult",
-    "ReLUNetwork",
-    "RunReport",
-    "StepResult",
-    "VerificationError",
-    "VerifyOptions",
-    "build_certificate",
-    "check_policies",
-    "load_certificate",
-    "load_network",
-    "parse_pairs",
-    "run_verification",
-    "save_network",
-    "verify_pair",
-    "verify_pairs",
-    "verify_system",
-    "write_certificate",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Certificate": "shield.certificate",
+    "build_certificate": "shield.certificate",
+    "check_policies": "shield.certificate",
+    "load_certificate": "shield.certificate",
+    "load_policies": "shield.certificate",
+    "require_system": "shield.certificate",
+    "write_certificate": "shield.certificate",
+    "InputError": "shield.errors",
+    "VerificationError": "shield.errors",
+    "ReLUNetwork": "shield.network",
+    "load_network": "shield.network",
+    "save_network": "shield.network",
+    "CheckResult": "shield.runtime.online",
+    "OnlineChecker": "shield.runtime.online",
+    "PairSets": "shield.certificate",
+    "ShieldWrapper": "shield.runtime.wrapper",
+    "PairCache": "shield.verify.cache",
+    "RunReport": "shield.verify.run",
+    "VerifyOptions": "shield.verify.options",
+    "parse_pairs": "shield.verify.inputs",
+    "run_verification": "shield.verify.run",
+    "verify_pairs": "shield.verify.backends",
+    "PairResult": "shield.verify.rebar",
+    "StepResult": "shield.verify.rebar",
+    "verify_pair": "shield.verify.rebar",
+    "verify_system": "shield.verify.rebar",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'shield' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

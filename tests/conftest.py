@@ -33,7 +33,7 @@ def si_certificate(tmp_path_factory) -> Path:
     import rebar_env
     from shield.certificate import build_certificate, write_certificate
     from shield.network import load_network
-    from shield.rebar import verify_pair
+    from shield.verify.rebar import verify_pair
 
     paths = [SI_POLICIES / f"avoid_agent_{a}_19.npz" for a in (1, 2)]
     if not all(p.is_file() for p in paths):

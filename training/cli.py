@@ -1,7 +1,9 @@
 """The ``rebar`` command line: one sub-command per module in :mod:`training.commands`.
 
-Each module there defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``;
-add new commands to ``COMMANDS`` below.
+Each module there defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``,
+and may define ``FLAGS``: the library's field names (:class:`shield.errors.InputError`) mapped to
+the command's flags, for the error message (default: ``time_limit`` -> ``--time-limit``). Add new
+commands to ``COMMANDS`` below.
 """
 
 from __future__ import annotations
@@ -49,14 +51,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def flag_of(module, field: str) -> str:
+    """The flag of ``module``'s command that sets the library field ``field``."""
+    return getattr(module, "FLAGS", {}).get(field, "--" + field.replace("_", "-"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rebar`` console script."""
+    from shield.errors import InputError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except InputError as err:
+        module = importlib.import_module(args._run.__module__)
+        print(f"rebar {args.command}: error: {flag_of(module, err.field)}: {err.message}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     except (ValueError, FileNotFoundError) as err:
         print(f"rebar {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -171,7 +171,7 @@ def _stage_data(run: _Run, scenario) -> Any:
 
 def _stage_train(run: _Run, scenario, ds, expert) -> tuple[Any, list[Path]]:
     from training.bc import BCConfig, train_bc
-    from training.rollout import evaluate
+    from training.episodes import run_episodes
 
     cfg = run.config
     pol_dir = run.out / "policies"
@@ -187,8 +187,8 @@ def _stage_train(run: _Run, scenario, ds, expert) -> tuple[Any, list[Path]]:
     paths = [pol_dir / f"agent_{i}.npz" for i in range(scenario.n_agents)]
     s = result.summary
     kw = dict(n_episodes=cfg.eval_episodes, seed=run.seed + 2, progress=run.progress)
-    ev_expert = evaluate(scenario, expert, **kw)
-    ev_bc = evaluate(scenario, result.policies, expert=expert, **kw)
+    ev_expert = run_episodes(scenario, expert, desc="expert", **kw)
+    ev_bc = run_episodes(scenario, result.policies, expert=expert, desc="clone", **kw)
     keys = ("collision_rate", "goal_reach_rate", "success_rate", "out_of_domain_rate",
             "mean_episode_length")  # fmt: skip
     run.summary["train"] = {
@@ -208,7 +208,7 @@ def _stage_train(run: _Run, scenario, ds, expert) -> tuple[Any, list[Path]]:
 def _stage_verify(run: _Run, scenario, policies, paths: list[Path]):
     from rebar_env.geometry import unit_directions
     from shield.certificate import build_certificate, load_certificate, write_certificate
-    from shield.rebar import verify_pair
+    from shield.verify.rebar import verify_pair
 
     cfg = run.config
     system = scenario.system
@@ -249,8 +249,8 @@ def _stage_verify(run: _Run, scenario, policies, paths: list[Path]):
             "directions_time_limited": int(sum(s.status.count("time_limit") for s in st)),
             "directions_unbounded": int(sum(o is None for s in st if not s.empty
                                             for o in s.offsets)),
-            "milp_seconds": float(sum(sum(s.seconds_milp) for s in st)),
-            "binaries": [s.binaries for s in st],
+            "milp_seconds": float(sum(sum(s.profile.seconds_milp) for s in st)),
+            "binaries": [s.profile.binaries for s in st],
         })  # fmt: skip
     run.summary["verify"] = {
         "certificate": str(cert_path),
@@ -274,7 +274,7 @@ def _stage_rbpua(run: _Run, scenario, policies, cert) -> None:
     import matplotlib.pyplot as plt
 
     from shield.plot import plot_pair, save_figure
-    from shield.rbpua import area_ratio, rbpua_samples
+    from shield.verify.rbpua import area_ratio, rbpua_samples
 
     cfg = run.config
     system = scenario.system
@@ -336,36 +336,6 @@ def _stage_rbpua(run: _Run, scenario, policies, cert) -> None:
     }
 
 
-def _learner(name: str, scenario, policies):
-    """A joint policy ``(obs (1, N, D), rng) -> (N, 2)`` by name (see :func:`_episodes`)."""
-    system = scenario.system
-    if name == "verified":
-        return lambda obs, rng: policies(obs)[0]
-    if name == "random":
-        return lambda obs, rng: rng.uniform(system.u_low, system.u_high)
-    if name != "greedy":
-        raise ValueError(f"learner: expected 'verified', 'random' or 'greedy', got {name!r}")
-    # next velocity v' = A_v x + B_v u: steer it to the goal at 90 % of the speed limit
-    n = system.n_agents
-    vel = slice(2, 4)
-    pinv = np.linalg.pinv(system.B[:, vel, :])  # (N, 2, 2)
-    vmax = 0.9 * np.min(np.abs(np.stack([system.x_low[:, vel], system.x_high[:, vel]])), axis=0)
-    goals = np.asarray(scenario.goals, dtype=np.float64)
-
-    def greedy(obs, rng):
-        # agent i's own state, from its own observation of the joint state
-        x = np.asarray(obs, dtype=np.float64)[0].reshape(n, n, 4)[np.arange(n), np.arange(n)]
-        to_goal = goals - x[:, :2]
-        dist = np.linalg.norm(to_goal, axis=1, keepdims=True)
-        speed = np.minimum(vmax, 0.5 * dist)
-        v_des = to_goal / np.maximum(dist, 1e-9) * speed
-        free = np.einsum("nij,nj->ni", system.A[:, vel, :], x) + system.c[:, vel]
-        u = np.einsum("nij,nj->ni", pinv, v_des - free)
-        return np.clip(u, system.u_low, system.u_high)
-
-    return greedy
-
-
 def _draw_hulls(ax, samples: list[np.ndarray]) -> None:
     """Dashed convex hulls of each step's RBPUA samples, coloured like the step's RBPOA."""
     import matplotlib.pyplot as plt
@@ -386,116 +356,21 @@ def _draw_hulls(ax, samples: list[np.ndarray]) -> None:
     ax.legend(loc="upper right", fontsize=7)
 
 
-def _joint_obs(obs: dict, agents: list[str]) -> np.ndarray:
-    return np.stack([obs[a] for a in agents])[None]
+def _rollout(scenario, cert, policies, *, learner: str, mode: str, episodes: int, seed: int,
+             progress: bool, desc: str, gif: Path | None = None, gif_size: int = 384) -> dict:
+    """Seeded episodes through a :class:`~shield.runtime.wrapper.ShieldWrapper` (one step of
+    certification ahead; the multi-step figures are counted beside it), as the episode runner
+    counts them. ``learner``: ``"verified"`` (the certified policies), ``"random"`` (uniform in U)
+    or ``"greedy"`` (straight to the goal, blind to the others). ``mode``: ``"flag"`` (actions
+    pass through: the unshielded runs) or ``"shield"``."""
+    from training.episodes import run_episodes
+    from training.learners import resolve_policy
 
-
-def _episodes(
-    scenario,
-    cert,
-    policies,
-    *,
-    learner: str,
-    mode: str | None,
-    episodes: int,
-    seed: int,
-    progress: bool,
-    desc: str,
-    gif: Path | None = None,
-    gif_size: int = 384,
-) -> dict[str, Any]:
-    """Run seeded episodes through a ShieldWrapper and count what happened.
-
-    ``learner``: ``"verified"`` (the certified policies), ``"random"`` (uniform in U) or
-    ``"greedy"`` (straight to the goal, blind to the other agents). ``mode``: ``"flag"`` (actions
-    pass through unchanged: the unshielded runs use it too, so interventions are counted, 0) or
-    ``"shield"``.
-    """
-    from rebar_env.env import parallel_env
-    from shield.wrapper import ShieldWrapper
-
-    act = _learner(learner, scenario, policies)
-    frames: list[np.ndarray] = []
-    counts = dict(steps=0, certified_steps=0, collision_steps=0, collisions_after_certified=0,
-                  certified_steps_multi=0, collisions_after_certified_multi=0,
-                  interventions=0, agent_interventions=0, no_certified_option=0,
-                  outside_domain=0, guarded_steps=0, collisions_after_guarded=0,
-                  collision_episodes=0, goal_episodes=0, out_of_domain_steps=0)  # fmt: skip
-    horizon = 1
-    rng = np.random.default_rng(seed)
-    with _bar(progress, total=episodes, unit="ep", desc=desc) as bar:
-        for ep in range(episodes):
-            record = gif is not None and ep == 0
-            env = parallel_env(scenario, render_mode="rgb_array" if record else None,
-                               render_size=gif_size)  # fmt: skip
-            wrapped = ShieldWrapper(env, cert, mode=mode, backup=list(policies.networks),
-                                    horizon=1)  # fmt: skip
-            agents = list(env.possible_agents)
-            obs, infos = wrapped.reset(seed=seed + ep)
-            if record:
-                frames.append(wrapped.render())
-            horizon = wrapped.checker.n_steps
-            covered = 0  # step results still covered by a multi-step certified state
-            collided_ep = goal_ep = False
-            while wrapped.agents:
-                certified = all(infos[a]["shield"]["certified"] for a in agents)
-                y = env.unwrapped.measured_state[0].reshape(-1)
-                multi = bool(wrapped.checker.check(y, steps=horizon).certified.all())
-                if multi:
-                    covered = horizon  # the next `horizon` step results are certified
-                u = act(_joint_obs(obs, agents), rng)
-                obs, _, _, _, infos = wrapped.step({a: u[k] for k, a in enumerate(agents)})
-                if record:
-                    frames.append(wrapped.render())
-                collided = any(infos[a]["cost"] > 0 for a in agents)
-                counts["steps"] += 1
-                counts["certified_steps"] += certified
-                counts["certified_steps_multi"] += multi
-                counts["collision_steps"] += collided
-                counts["collisions_after_certified"] += certified and collided
-                counts["out_of_domain_steps"] += any(infos[a]["out_of_domain"] for a in agents)
-                if covered > 0 and collided:
-                    counts["collisions_after_certified_multi"] += 1
-                covered = max(0, covered - 1)
-                collided_ep |= collided
-                goal_ep |= all(infos[a]["goal_reached"] for a in agents)
-                sh = infos[agents[0]]["shield"]
-                if mode == "shield":
-                    event = sh["event"]
-                    switched = any(infos[a]["shield"]["shield_intervened"] for a in agents)
-                    counts["interventions"] += switched
-                    counts["agent_interventions"] += sum(
-                        infos[a]["shield"]["shield_intervened"] for a in agents
-                    )
-                    counts["no_certified_option"] += event == "no_certified_option"
-                    counts["outside_domain"] += event == "outside_domain"
-                    if event is None:
-                        counts["guarded_steps"] += 1
-                        counts["collisions_after_guarded"] += collided
-                else:
-                    counts["outside_domain"] += bool(sh["outside_domain"])
-                if not wrapped.agents:
-                    totals = infos[agents[0]]["shield_episode"]
-                    if mode != "shield":
-                        counts["interventions"] += totals["interventions"]
-                        counts["agent_interventions"] += totals["agent_interventions"]
-            counts["collision_episodes"] += collided_ep
-            counts["goal_episodes"] += goal_ep
-            env.close()
-            bar.update(1)
-    out: dict[str, Any] = {"learner": learner, "shield_mode": mode, "episodes": episodes, **counts}
-    out["certified_fraction"] = counts["certified_steps"] / max(1, counts["steps"])
-    out["certified_fraction_multi"] = counts["certified_steps_multi"] / max(1, counts["steps"])
-    out["multi_step_horizon"] = horizon
-    if gif is not None and frames:
-        out["gif"] = str(_write_gif(frames, gif, fps=int(env.metadata.get("render_fps", 10))))
-    return out
-
-
-def _write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
-    from rebar_env.rendering import save_gif
-
-    return save_gif(frames, path, fps)
+    policy = policies if learner == "verified" else resolve_policy(learner, scenario)[0]
+    out = run_episodes(scenario, policy, episodes, seed, certificate=cert, mode=mode,
+                       backup=list(policies.networks), horizon=1, progress=progress, desc=desc,
+                       gif=gif, gif_size=gif_size)  # fmt: skip
+    return {"learner": learner, "shield_mode": mode, **out}
 
 
 # -- the pipeline -------------------------------------------------------------------------------
@@ -561,7 +436,7 @@ def run_demo(
         _stage_rbpua(run, scenario, policies, cert)
     common = dict(episodes=cfg.episodes, progress=progress, gif_size=cfg.gif_size)
     with run.stage("rollout_verified"):
-        run.summary["rollout_verified"] = _episodes(
+        run.summary["rollout_verified"] = _rollout(
             scenario, cert, policies, learner="verified", mode="flag", seed=seed + 10_000,
             desc="verified pair (flag)", gif=out / "episode.gif", **common,
         )  # fmt: skip
@@ -570,7 +445,7 @@ def run_demo(
             key = f"rollout_{learner}" + ("_shield" if mode == "shield" else "")
             gif = out / "episode-shield.gif" if (learner, mode) == ("greedy", "shield") else None
             with run.stage(key):
-                run.summary[key] = _episodes(
+                run.summary[key] = _rollout(
                     scenario, cert, policies, learner=learner, mode=mode, seed=seed + 20_000,
                     desc=f"{learner} learner" + (" + shield" if mode == "shield" else ""),
                     gif=gif, **common,
@@ -622,8 +497,9 @@ def format_table(summary: dict[str, Any]) -> str:
             text += (f" ({r['multi_step_horizon']}-step: {r['certified_fraction_multi']:.1%}), "
                      f"collisions after certified: {r['collisions_after_certified']}")  # fmt: skip
         if key.endswith("_shield"):
-            text += (f", interventions {r['interventions']}, no_certified_option "
-                     f"{r['no_certified_option']}, outside_domain {r['outside_domain']}, "
+            ev = r["events"]
+            text += (f", interventions {r['intervention_rate']:.1%}, no_certified_option "
+                     f"{ev['no_certified_option']}, outside_domain {ev['outside_domain']}, "
                      f"collisions after guarded: {r['collisions_after_guarded']}")  # fmt: skip
         add(label, text)
     t = summary.get("timings_s", {})

@@ -8,13 +8,29 @@ format as behavior cloning, so :mod:`shield` verifies an RL policy exactly like 
 exported network gives the deterministic action *before* clipping; U is applied by the system).
 
 :func:`warm_start_actor` copies a BC policy into the actor after construction (SB3 initialises
-its own weights when the model is built).
+its own weights when the model is built). :func:`train_rl_shielded` trains with the runtime
+shield in the loop (:class:`training.vec_env.ShieldedVecEnv`, statistics by
+:class:`training.callbacks.ShieldStatsCallback`).
+
+Which action goes into PPO's rollout buffer
+-------------------------------------------
+The **proposed** one: the action the policy sampled. PPO's loss uses the likelihood ratio
+``pi_new(a | s) / pi_old(a | s)`` of the action ``a`` drawn from ``pi_old``; an action the shield
+substituted was drawn from the backup policy, not from ``pi_old``, so storing it would make the
+ratio (and GAE's on-policy assumption) wrong, and its log-probability under the Gaussian actor
+can be arbitrarily small, which blows up the update. The shield is part of the environment: the
+applied (overridden) action changes the next state and the reward (``intervention_penalty``),
+and that is how the learner feels it. SB3 stores the sampled action by construction (the VecEnv
+receives a clipped copy); this VecEnv does not change that. The applied action is available in
+``infos[s]["shield"]["applied_action"]``.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +40,7 @@ import torch
 from torch import nn
 
 from rebar_env.scenarios import Scenario
+from shield.certificate import Certificate, load_policies, open_certificate
 from shield.network import ReLUNetwork
 from training.io import write_json
 from training.policies import (
@@ -36,7 +53,15 @@ from training.policies import (
 from training.seeding import seed_everything
 from training.vec_env import make_vec_env
 
-__all__ = ["RLConfig", "actor_network", "export_actor", "make_ppo", "train_rl", "warm_start_actor"]
+__all__ = [
+    "RLConfig",
+    "actor_network",
+    "export_actor",
+    "make_ppo",
+    "train_rl",
+    "train_rl_shielded",
+    "warm_start_actor",
+]
 
 
 @dataclass
@@ -266,3 +291,99 @@ def learn_and_export(
         summary["sha256"] = policies.sha256()
         write_json(out / "summary.json", summary)
     return model, policies, summary
+
+
+def train_rl_shielded(
+    scenario: Scenario,
+    certificate: Certificate | str | os.PathLike,
+    config: Any = None,
+    out_dir: str | os.PathLike | None = None,
+    init: PolicySet | None = None,
+    *,
+    mode: str = "shield",
+    intervention_penalty: float = 0.0,
+    horizon: int | None = None,
+    log_formats: Sequence[str] | None = None,
+    callback: Any = None,
+) -> tuple[Any, PolicySet, dict[str, Any]]:
+    """:func:`train_rl` with the shield in the loop (:class:`training.vec_env.ShieldedVecEnv`).
+
+    The model is :func:`make_ppo`'s (same hyper-parameters, seeding, optional warm start), moved
+    onto a :class:`~training.vec_env.ShieldedVecEnv` with ``set_env``, and trained with a
+    :class:`~training.callbacks.ShieldStatsCallback`. PPO's buffer holds the proposed actions
+    (module docstring).
+
+    :param scenario: the scenario.
+    :param certificate: the backup pair's certificate (or its path).
+    :param config: an :class:`RLConfig`.
+    :param out_dir: where the exported policies, ``model.zip``, ``summary.json`` and the SB3
+        log (``progress.csv``, with the ``shield/...`` columns) go.
+    :param init: optional BC policies to warm-start the actor.
+    :param mode: ``"shield"`` (override, default) or ``"flag"`` (report only).
+    :param intervention_penalty: subtracted from an overridden agent's reward.
+    :param horizon: steps ahead to certify.
+    :param log_formats: SB3 logger formats (default ``["csv"]`` when ``out_dir`` is given;
+        without ``out_dir`` only ``"stdout"``, as file formats need a folder).
+    :param callback: the statistics callback (default: a new :class:`ShieldStatsCallback`).
+    :return: the model, the exported policy set and the summary (``summary["shield"]``).
+    :raises ValueError: file formats in ``log_formats`` without ``out_dir``.
+    """
+    from stable_baselines3.common.logger import HumanOutputFormat, Logger, configure
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from training.callbacks import ShieldStatsCallback
+    from training.vec_env import ShieldedVecEnv
+
+    if out_dir is None and log_formats and set(log_formats) - {"stdout"}:  # before building
+        raise ValueError(f"log_formats: {list(log_formats)} write files; pass out_dir")
+    config = config or RLConfig()
+    torch.set_num_threads(1)
+    certificate = open_certificate(certificate, scenario.system, f"scenario {scenario.name!r}")
+    backup = load_policies(certificate)
+    cert_path = None if certificate.source is None else str(certificate.source)
+    venv = VecMonitor(
+        ShieldedVecEnv(
+            scenario,
+            certificate,
+            config.n_envs,
+            seed=config.seed,
+            ego=config.ego,
+            mode=mode,
+            intervention_penalty=intervention_penalty,
+            horizon=horizon,
+            backup=backup,
+        )
+    )
+    model = make_ppo(scenario, config)
+    if init is not None:
+        warm_start_actor(model, init, scenario)
+    model.set_env(venv)
+    if log_formats is None and out_dir is not None:
+        log_formats = ["csv"]
+    if log_formats:
+        if out_dir is None:  # stdout only: no folder (SB3's configure would make a temp one)
+            model.set_logger(Logger(None, [HumanOutputFormat(sys.stdout)]))
+        else:
+            model.set_logger(configure(str(Path(out_dir)), list(log_formats)))
+    callback = callback if callback is not None else ShieldStatsCallback()
+
+    def shield_summary() -> dict[str, Any]:
+        return {
+            "shield": {
+                "certificate": cert_path,
+                "mode": mode,
+                "intervention_penalty": float(intervention_penalty),
+                "buffer_action": "proposed",
+                **callback.summary(),
+            }
+        }
+
+    return learn_and_export(
+        model,
+        scenario,
+        config,
+        out_dir,
+        warm_start=init is not None,
+        callback=callback,
+        extra_summary=shield_summary,
+    )

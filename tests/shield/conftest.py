@@ -15,7 +15,7 @@ import pytest
 
 from rebar_env.scenarios import make_scenario
 from shield.network import load_network
-from shield.rebar import PairResult, verify_pair
+from shield.verify.rebar import PairResult, verify_pair
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 REFERENCE = SHARED / "reference"

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shield.bounds import interval_bounds, safe_lp_lower_bound
-from shield.milp import new_highs
+from shield.highs import new_highs
 from shield.network import ReLUNetwork
+from shield.verify.bounds import interval_bounds, safe_lp_lower_bound
 
 
 def _random_net(rng, sizes=(6, 8, 8, 2)) -> ReLUNetwork:

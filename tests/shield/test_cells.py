@@ -7,12 +7,14 @@ import pytest
 
 from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
-from shield.bounds import interval_bounds
-from shield.cells import cell_offsets, clipped_support_network
-from shield.crown import linear_bounds
+from shield.certificate import STATUS_CELL_BOUND
 from shield.network import ReLUNetwork, load_network
-from shield.rbpua import rbpua_samples
-from shield.rebar import STATUS_CELL_BOUND, verify_pair
+from shield.verify.bounds import interval_bounds
+from shield.verify.cell_boxes import clipped_support_network
+from shield.verify.cells import cell_offsets
+from shield.verify.crown import linear_bounds
+from shield.verify.rbpua import rbpua_samples
+from shield.verify.rebar import verify_pair
 
 from .conftest import REFERENCE, reference_case
 
@@ -114,7 +116,7 @@ def test_vector_field_cells_contain_every_sampled_member(vf_pair):
     pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(11))
     assert len(pts) > 1_000
     assert np.all(pts @ D.T >= off - 1e-9)
-    members = np.array([np.inf if m is None else m for m in step.members_min])
+    members = np.array([np.inf if m is None else m for m in step.profile.members_min])
     assert np.all(members >= off)
     # better than the trivial relative-displacement box in most directions (the MILP's result)
     trivial = -np.max(np.abs(D) @ np.array([3.0, 3.0])[:, None], axis=1)
@@ -141,8 +143,6 @@ def test_method_is_checked(vf_pair):
     D = unit_directions(8)
     with pytest.raises(ValueError, match="method"):
         verify_pair(system, nets, 0, 1, D, method="lp")
-    with pytest.raises(ValueError, match="released noise bug"):
-        verify_pair(system, nets, 0, 1, D, method="cells", _released_noise_bug=True)
     with pytest.raises(ValueError, match="time_limit"):
         verify_pair(system, nets, 0, 1, D, method="cells", time_limit=-1.0)
 
@@ -151,12 +151,12 @@ def test_members_are_true_states_of_X_with_errors_within_eps():
     """A state the policies take into the target is a member only if it lies in X and its
     measurement error within ``eps`` (a point a hair outside, as an LP may return, is not)."""
     from rebar_env.geometry import Polygon
-    from shield.cells import _Members
+    from shield.verify.cell_members import Members
 
     system = make_scenario("rvo-pair-si").system
     zero = ReLUNetwork((np.zeros((3, 8)), np.zeros((2, 3))), (np.ones(3), np.zeros(2)))
     D = unit_directions(4)
-    members = _Members(system, [zero, zero], 0, 1, D, Polygon(system.collision.H,
+    members = Members(system, [zero, zero], 0, 1, D, Polygon(system.collision.H,
                                                                  system.collision.d))  # fmt: skip
     s = np.zeros((1, 2, 4))
     s[0, 0, :2] = system.x_high[0, :2]  # agent 0 in a corner of X

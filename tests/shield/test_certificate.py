@@ -11,13 +11,14 @@ import pytest
 from rebar_env.geometry import Polygon, unit_directions
 from rebar_env.scenarios import make_scenario
 from shield.certificate import (
+    Certificate,
     build_certificate,
     check_policies,
     load_certificate,
-    validate_certificate,
+    step_verified_safe,
     write_certificate,
 )
-from shield.rebar import PairResult, StepResult, step_verified_safe
+from shield.verify.rebar import PairResult, StepResult
 
 from .test_encoding import _random_nets
 
@@ -60,7 +61,7 @@ def test_partial_certificate_is_not_safe(tmp_path, setup):
     system = make_scenario("vector-field-10").system
     nets = _random_nets(np.random.default_rng(0), system.joint_state_dim, n=10)
     data = build_certificate(system, nets, [None] * 10, unit_directions(12), [_pair(system, 0.8)])
-    assert data["complete"] is False and data["verified_safe"] is False
+    assert data.to_dict()["complete"] is False and data.to_dict()["verified_safe"] is False
     cert = load_certificate(write_certificate(tmp_path / "c.json", data))
     assert cert.pairs == [(0, 1)] and not cert.complete and not cert.verified_safe
 
@@ -69,9 +70,7 @@ def test_check_policies_refuses_other_weights(setup):
     system, nets = setup
     cert_data = build_certificate(system, nets, [None, None], unit_directions(12),
                                   [_pair(system, 0.8)])
-    from shield.certificate import Certificate
-
-    cert = Certificate.from_dict(cert_data)
+    cert = Certificate.from_dict(cert_data.to_dict())
     other = _random_nets(np.random.default_rng(1), system.joint_state_dim)
     with pytest.raises(ValueError, match="agent 0"):
         check_policies(cert, other)
@@ -99,17 +98,15 @@ def test_check_policies_refuses_other_weights(setup):
 def test_validation_names_the_field(tmp_path, setup, mutate, field):
     system, nets = setup
     good = build_certificate(system, nets, [None, None], unit_directions(12), [_pair(system, 0.8)])
-    bad = copy.deepcopy(good)
+    bad = copy.deepcopy(good.to_dict())
     mutate(bad)
     with pytest.raises(ValueError, match=field):
-        validate_certificate(bad)
+        Certificate.from_dict(bad)
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(bad))
     with pytest.raises(ValueError, match=field):
         load_certificate(path)
-    with pytest.raises(ValueError, match=field):
-        write_certificate(tmp_path / "never.json", bad)
-    assert not (tmp_path / "never.json").exists()
+    Certificate.from_dict(good.to_dict())  # the unmutated form is valid
 
 
 def test_not_json(tmp_path):
@@ -119,3 +116,55 @@ def test_not_json(tmp_path):
         load_certificate(p)
     with pytest.raises(FileNotFoundError):
         load_certificate(tmp_path / "missing.json")
+
+
+def test_policy_paths_are_relative_to_the_certificate_folder(tmp_path, setup, monkeypatch):
+    """The one path rule: a relative policy path is written relative to the certificate's folder
+    and resolved against it, so a folder of certificate and policies can be moved whole."""
+    import shutil
+
+    from shield.certificate import load_policies
+    from shield.network import save_network
+
+    system, nets = setup
+    work = tmp_path / "work"
+    (work / "pol").mkdir(parents=True)
+    for a, net in enumerate(nets):
+        save_network(net, work / "pol" / f"agent_{a}.npz")
+    monkeypatch.chdir(work)  # the paths below are relative to the working directory
+    cert = build_certificate(system, nets, ["pol/agent_0.npz", "pol/agent_1.npz"],
+                             unit_directions(12), [_pair(system, 0.8)])  # fmt: skip
+    out = write_certificate(work / "certs" / "c.json", cert)
+    on_disk = json.loads(out.read_text())
+    assert [p["path"] for p in on_disk["policies"]] == ["../pol/agent_0.npz", "../pol/agent_1.npz"]
+    moved = shutil.move(str(work), str(tmp_path / "elsewhere"))
+    monkeypatch.chdir(tmp_path)
+    loaded = load_certificate(f"{moved}/certs/c.json")
+    got = load_policies(loaded)
+    assert [n.sha256() for n in got] == [n.sha256() for n in nets]
+    with pytest.raises(FileNotFoundError, match="agent 0"):
+        load_policies(loaded, relative_to=tmp_path)  # another anchor: the files are not there
+    # an absolute path stays absolute
+    absolute = build_certificate(system, nets, [f"{moved}/pol/agent_0.npz", None],
+                                 unit_directions(12), [_pair(system, 0.8)])  # fmt: skip
+    data = json.loads(write_certificate(tmp_path / "a.json", absolute).read_text())
+    assert data["policies"][0]["path"] == f"{moved}/pol/agent_0.npz"
+    assert data["policies"][1]["path"] is None
+    with pytest.raises(ValueError, match="agent 1 has no recorded path"):
+        load_policies(load_certificate(tmp_path / "a.json"))
+
+
+def test_require_system_names_what_differs(setup):
+    from shield.certificate import require_system
+    from shield.errors import InputError
+
+    system, nets = setup
+    cert = build_certificate(system, nets, [None, None], unit_directions(12), [_pair(system, 0.8)])
+    require_system(cert, system)  # the same system: nothing to say
+    other = make_scenario("rvo-pair-di").system
+    with pytest.raises(InputError, match="different system.*scenario 'x'") as err:
+        require_system(cert, other, "scenario 'x'")
+    assert err.value.field == "certificate"
+    independent = make_scenario("rvo-pair-si", measurement="independent").system
+    with pytest.raises(InputError, match="measurement model"):
+        require_system(cert, independent)

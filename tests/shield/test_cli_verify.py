@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from shield.certificate import load_certificate
+from shield.runtime.online import OnlineChecker
 from training.cli import main
 
 from .conftest import REFERENCE
@@ -23,7 +24,7 @@ def test_verify_then_plot(tmp_path, reference, capsys):
     assert "(0, 1)" in text and "system verified safe: False" in text
     cert = load_certificate(out)
     assert cert.pairs == [(0, 1)] and cert.complete and not cert.verified_safe
-    assert cert.data["options"]["next_state_in_domain"] is True
+    assert cert.options["next_state_in_domain"] is True
     png = tmp_path / "fig.png"
     assert main(["plot", str(out), "--out", str(png), "--samples", "20000"]) == 0
     assert png.stat().st_size > 10_000
@@ -52,15 +53,16 @@ def test_verify_method_cells(tmp_path, reference, capsys):
     row = next(line for line in capsys.readouterr().out.splitlines() if "(0, 1)" in line)
     assert "cell bound" in row and "optimal" not in row
     cert = load_certificate(out)
-    assert cert.data["options"]["method"] == "cells"
-    assert "cell_bound" in cert.data["options"]["margin"]
-    step = cert.data["pairs"][0]["steps"][0]
-    assert step["status"] == ["cell_bound"] * 8
-    off = np.array(step["offsets"], float)
-    members = np.array([np.inf if m is None else m for m in step["profile"]["members_min"]])
+    assert cert.options["method"] == "cells"
+    assert "cell_bound" in cert.options["margin"]
+    step = cert.entries[0].steps[0]
+    assert list(step.status) == ["cell_bound"] * 8
+    off = np.array(step.offsets, float)
+    members = np.array([np.inf if m is None else m for m in step.profile.members_min])
     assert np.all(off <= members)
-    far = cert.check(np.array([2.0, 2.0, 0, 0, 8.0, 8.0, 0, 0]))  # 6 apart: beyond any reach
-    near = cert.check(np.array([5.0, 5.0, 0, 0, 5.5, 5.0, 0, 0]))  # inside the collision box
+    checker = OnlineChecker.from_certificate(cert)
+    far = checker.check(np.array([2.0, 2.0, 0, 0, 8.0, 8.0, 0, 0]))  # 6 apart: beyond any reach
+    near = checker.check(np.array([5.0, 5.0, 0, 0, 5.5, 5.0, 0, 0]))  # inside the collision box
     assert far.certified.tolist() == [[True]] and near.certified.tolist() == [[False]]
 
 
@@ -79,7 +81,7 @@ def test_verify_reports_implied_directions(tmp_path, capsys):
                "--out", str(out), "--no-progress", "--no-cache"])  # fmt: skip
     assert rc == 0
     text = capsys.readouterr().out
-    status = load_certificate(out).data["pairs"][0]["steps"][0]["status"]
+    status = list(load_certificate(out).entries[0].steps[0].status)
     n = status.count("implied")
     assert n >= 4 and set(status) == {"optimal", "implied"}
     assert f"directions: {n} of 16 implied" in text
@@ -98,7 +100,7 @@ def test_verify_reports_stopped_milps(tmp_path, reference, capsys):
                "--no-cache"])  # fmt: skip
     assert rc == 0
     text = capsys.readouterr().out
-    status = load_certificate(out).data["pairs"][0]["steps"][0]["status"]
+    status = list(load_certificate(out).entries[0].steps[0].status)
     n = status.count("time_limit")
     assert n >= 1
     row = next(line for line in text.splitlines() if "(0, 1)" in line)

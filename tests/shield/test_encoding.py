@@ -8,8 +8,10 @@ import pytest
 import torch
 
 from rebar_env.scenarios import make_scenario
-from shield.milp import PairModel, interval_pair_bounds, new_highs, tighten_bounds
+from shield.highs import new_highs
 from shield.network import ReLUNetwork
+from shield.verify.milp import PairModel
+from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
 
 from .conftest import reference_case
 

@@ -1,16 +1,20 @@
-"""The shield's compiled accept test against the same test written in numpy, per-agent dynamics."""
+"""The shield's compiled accept test against the same test in numpy, with the system's own dynamics
+step (:meth:`MultiAgentSystem.step`), per-agent dynamics."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from shield.kernels import proposal_clear
+from rebar_env import MultiAgentSystem, Polygon
+from shield.runtime.kernels import proposal_clear
 
 
 def _numpy_clear(proposed, y, A, B, c, u_low, u_high, radius, neg_x_low, x_high, pi, pj, dirs,
                  threshold, n_steps, n_facets):  # fmt: skip
-    u = np.clip(proposed, u_low, u_high)
-    nxt = np.einsum("nsr,nr->ns", A, y) + np.einsum("nsr,nr->ns", B, u) + c
+    system = MultiAgentSystem(A, B, c, u_low, u_high, -neg_x_low, x_high, np.zeros_like(y),
+                              Polygon.box(1.0))  # fmt: skip
+    u = system.clip_control(proposed)
+    nxt = system.step(y, u, clipped=True)
     in_x = np.all((-nxt + radius <= neg_x_low) & (nxt + radius <= x_high))
     center = nxt[pj, :2] - nxt[pi, :2]
     dots = np.einsum("pd,pdk->pk", center, dirs)

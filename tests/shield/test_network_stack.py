@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shield.network import NetworkStack, ReLUNetwork
+from shield.network import ReLUNetwork
+from shield.runtime.stack import NetworkStack
 
 
 def _random_net(rng, sizes):

@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rebar_env import Polygon, make_scenario, unit_directions
-from shield.online import OnlineChecker, PairSets
+from shield.certificate import PairSets
+from shield.runtime.online import OnlineChecker
 
 
 def random_rbpoa(rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -273,24 +274,22 @@ def test_box_tester_with_padded_and_empty_steps_matches_the_batched_test():
                 assert tester.clear(center[b]) == (not batched[b].any())
 
 
-def test_pair_difference_product_is_exact():
-    """``D @ pos`` is ``pos[j] - pos[i]`` bit for bit (the check's and the shield's centres)."""
-    from shield.online import _pair_difference
-
+def test_pair_centres_are_exact_differences():
+    """The shield's pair centres (``MultiAgentSystem.relative_positions``) are ``pos[j] - pos[i]``
+    bit for bit, as the check's, at any scale."""
     system = make_scenario("circle-swap", n_agents=7).system
     pi = np.array([i for i, _ in system.pairs])
     pj = np.array([j for _, j in system.pairs])
-    diff = _pair_difference(pi, pj, system.n_agents)
     rng = np.random.default_rng(15)
     for scale in (1e-300, 1e-8, 1.0, 1e8, 1e300):
-        pos = scale * rng.normal(size=(system.n_agents, 2))
-        assert np.array_equal(diff @ pos, pos[pj] - pos[pi])
+        x = scale * rng.normal(size=(system.n_agents, 4))
+        assert np.array_equal(system.relative_positions(x), x[pj, :2] - x[pi, :2])
 
 
 def test_rbpoa_support_is_exact_and_never_above_the_minimum():
     """The axis supports of an RBPOA come from its vertices: at most rounding below the true
     minimum, never above it (an LP's objective can sit above it by its optimality tolerance)."""
-    from shield.online import _rbpoa_support
+    from shield.runtime.online import _rbpoa_support
 
     rng = np.random.default_rng(3)
     D = unit_directions(40)

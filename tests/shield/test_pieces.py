@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from rebar_env.geometry import unit_directions
-from shield.pieces import PieceSearch
-from shield.search import DirectionSolver
+from shield.verify.pieces import PieceSearch
+from shield.verify.search import DirectionSolver
 
 from .test_search import _small_model
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rebar_env.geometry import Polygon, unit_directions
-from shield.rebar import polygon_from_offsets, step_verified_safe
+from shield.certificate import polygon_from_offsets, step_verified_safe
 
 
 @pytest.mark.parametrize("n", [8, 12, 40])

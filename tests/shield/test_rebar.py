@@ -7,14 +7,10 @@ import pytest
 
 from rebar_env.geometry import Polygon, unit_directions
 from rebar_env.system import MultiAgentSystem, single_integrator
-from shield.rbpua import rbpua_samples
-from shield.rebar import (
-    VerificationError,
-    offset_margin,
-    polygon_from_offsets,
-    step_verified_safe,
-    verify_pair,
-)
+from shield.certificate import offset_margin, polygon_from_offsets, step_verified_safe
+from shield.errors import VerificationError
+from shield.verify.rbpua import rbpua_samples
+from shield.verify.rebar import verify_pair
 
 from .conftest import reference_case
 from .test_encoding import _random_nets
@@ -43,7 +39,7 @@ def test_infeasible_pair_is_empty_and_safe():
         assert step.offsets == [None] * 6
         assert step.verified_safe and step.polygon is None
     assert res.verified_safe
-    entry = res.to_dict()
+    entry = res.entry().to_dict()
     assert entry["steps"][0]["offsets"] == [None] * 6 and entry["verified_safe"] is True
 
 
@@ -133,7 +129,7 @@ def test_pair_without_binaries_gets_its_lp_bound():
     nets = [ReLUNetwork((np.zeros((3, n_in)), np.zeros((2, 3))), (np.ones(3), ua)) for ua in u]
     D = unit_directions(8)
     step = verify_pair(system, nets, 0, 1, D).steps[0]
-    assert step.binaries == 0
+    assert step.profile.binaries == 0
     # Δ' = Δ + u_1 - u_0 must lie in the unit box: the set is that box shifted by u_0 - u_1
     exact = ((system.collision.vertices + u[0] - u[1]) @ D.T).min(axis=0)
     off = np.array(step.offsets, float)

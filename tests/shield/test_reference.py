@@ -8,11 +8,12 @@ import torch
 
 from rebar_env.geometry import Polygon
 from rebar_env.scenarios import make_scenario
-from shield.rbpua import area_ratio, sample_states
-from shield.rebar import verify_pair
-from shield.search import IMPLIED_TOL
+from shield.verify.rbpua import area_ratio, sample_states
+from shield.verify.rebar import verify_pair
+from shield.verify.search import IMPLIED_TOL
 
 from .conftest import CASES, reference_case, reference_result
+from .helpers import released_noise_bug
 from .test_encoding import torch_policy
 
 N_SAMPLES = 1_000_000
@@ -52,6 +53,7 @@ def test_reproduces_reference_offsets(reference, case):
     system, nets, D, ref_min = reference_case(reference, case)
     res = reference_result(reference, case)
     step = res.steps[0]
+    prof = step.profile
     assert not step.empty and set(step.status) <= {"optimal", "implied"}
     off = np.array(step.offsets, dtype=float)
     err = off - ref_min
@@ -61,9 +63,9 @@ def test_reproduces_reference_offsets(reference, case):
     assert np.all(err[implied] >= -IMPLIED_TOL - 1e-5)
     assert np.all(np.abs(err[~implied]) <= 1e-5)
     print(f"\n{case}: max |offset - reference| = {np.max(np.abs(err)):.2e}, "
-          f"max (offset - reference) = {np.max(err):.2e}, binaries {step.binaries_interval} -> "
-          f"{step.binaries}, obbt {step.seconds_obbt:.2f} s, build {step.seconds_build:.3f} s, "
-          f"milp {np.sum(step.seconds_milp):.1f} s (max {np.max(step.seconds_milp):.1f} s)")
+          f"max (offset - reference) = {np.max(err):.2e}, binaries {prof.binaries_interval} -> "
+          f"{prof.binaries}, obbt {prof.seconds_obbt:.2f} s, build {prof.seconds_build:.3f} s, "
+          f"milp {np.sum(prof.seconds_milp):.1f} s (max {np.max(prof.seconds_milp):.1f} s)")
     assert np.max(np.abs(err)) <= 1e-3
     assert np.max(err) <= 1e-6  # never above the exact value: a smaller set would be unsound
     assert res.verified_safe is False  # these RBPOAs stick out of the collision box
@@ -146,8 +148,8 @@ def test_falsification_catches_released_noise_bug(reference):
     """
     system, nets, D, ref_min = reference_case(reference, "single_integrator_epoch19")
     pick = np.unique(np.concatenate([np.arange(0, 40, 10), np.arange(1, 40, 10)]))
-    bug = verify_pair(system, nets, 0, 1, D[pick], next_state_in_domain=True,
-                      _released_noise_bug=True)
+    with released_noise_bug():
+        bug = verify_pair(system, nets, 0, 1, D[pick], next_state_in_domain=True)
     bug_off = np.array(bug.steps[0].offsets)
     rng = np.random.default_rng(11)
     exact = reference_result(reference, "single_integrator_epoch19").steps[0]

@@ -7,18 +7,13 @@ import pytest
 
 from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
-from shield.milp import (
-    PairModel,
-    Region,
-    full_region,
-    interval_pair_bounds,
-    measurement_box,
-    noise_radius,
-)
 from shield.network import ReLUNetwork
-from shield.rbpua import rbpua_samples
-from shield.rebar import verify_pair
-from shield.search import IMPLIED_TOL, DirectionSolver, _Schedule, solve_directions
+from shield.verify.milp import PairModel
+from shield.verify.pair_bounds import interval_pair_bounds
+from shield.verify.rbpua import rbpua_samples
+from shield.verify.rebar import verify_pair
+from shield.verify.search import IMPLIED_TOL, DirectionSolver, _Schedule, solve_directions
+from shield.verify.uncertainty import Region, full_region, measurement_box, noise_radius
 
 from .test_encoding import _check_fixed_inputs, _random_nets
 
@@ -116,7 +111,7 @@ def test_workers_give_the_serial_offsets():
     a, b = serial.steps[0], par.steps[0]
     assert a.status == b.status and not a.empty
     np.testing.assert_allclose(np.array(a.offsets, float), np.array(b.offsets, float), atol=1e-5)
-    assert a.binaries == b.binaries
+    assert a.profile.binaries == b.profile.binaries
 
 
 def test_relative_box_does_not_change_offsets():

@@ -15,7 +15,7 @@ from pettingzoo.test import parallel_api_test
 import rebar_env
 from shield.certificate import load_certificate
 from shield.network import ReLUNetwork, load_network
-from shield.wrapper import ShieldWrapper
+from shield.runtime.wrapper import ShieldWrapper
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 POLICIES = SHARED / "reference" / "rebar-policies" / "single_integrator"
@@ -135,12 +135,12 @@ def test_outside_domain_is_never_certified(cert_path):
 
 
 def test_mismatched_system_measurement_and_policies_are_refused(cert_path):
-    with pytest.raises(ValueError, match="system description"):
+    with pytest.raises(ValueError, match="different system"):
         ShieldWrapper(rebar_env.parallel_env("rvo-pair-di"), cert_path)
     with pytest.raises(ValueError, match="measurement"):
         ShieldWrapper(rebar_env.parallel_env("rvo-pair-si", measurement="independent"), cert_path)
     cert = load_certificate(cert_path)
-    good = [load_network(p["path"]) for p in cert.data["policies"]]
+    good = [load_network(p.path) for p in cert.policies]
     bad = ReLUNetwork(
         tuple(w * 1.01 for w in good[1].weights), good[1].biases, source="tampered.npz"
     )
@@ -175,15 +175,16 @@ def test_certificate_check_api_on_a_real_certificate(cert_path):
     import shield
 
     cert = shield.load_certificate(cert_path)
+    checker = shield.OnlineChecker.from_certificate(cert)
     system = cert.system
     rng = np.random.default_rng(7)
     y = rng.uniform(system.x_low, system.x_high, size=(3000, 2, 4)).reshape(3000, -1)
-    exact = cert.check(y)
-    highs = cert.check(y, backend="highs")
+    exact = checker.check(y)
+    highs = checker.check(y, backend="highs")
     assert exact.certified.shape == (3000, len(cert.pairs)) and cert.pairs == [(0, 1)]
     assert np.array_equal(exact.certified, highs.certified)
     assert 0.0 < exact.certified.mean() < 1.0
-    single = cert.check(y[0])
+    single = checker.check(y[0])
     assert single.certified.shape == (1, 1) and single.certified[0, 0] == exact.certified[0, 0]
 
 

@@ -18,10 +18,15 @@ import pytest
 
 import rebar_env
 from rebar_env import Polygon, unit_directions
-from shield.certificate import build_certificate, write_certificate
+from shield.certificate import (
+    PairEntry,
+    StepEntry,
+    build_certificate,
+    step_verified_safe,
+    write_certificate,
+)
 from shield.network import ReLUNetwork, save_network
-from shield.rebar import step_verified_safe
-from shield.wrapper import ShieldWrapper
+from shield.runtime.wrapper import ShieldWrapper
 
 
 class ReferenceShield(ShieldWrapper):
@@ -37,7 +42,7 @@ class ReferenceShield(ShieldWrapper):
         return self._predict_hits(center)[0]  # the batched test
 
     def _backup_actions(self):
-        measured = self._base.core.measured[0]  # every network gets its own input row
+        measured = self._base.measurement  # every network gets its own input row
         n = self._system.n_agents
         inputs = np.broadcast_to(measured.reshape(measured.shape[0], -1), (n, n * 4))
         return self._system.clip_control(self._backup_stack(inputs))
@@ -128,12 +133,8 @@ def _box_certificate(folder: Path, n_agents: int, radius: float) -> Path:
     dirs = unit_directions(16)
     offs = Polygon.box(radius).support(dirs).tolist()
     safe = step_verified_safe(system.collision, dirs, offs, False)
-    step = {"directions": dirs.tolist(), "offsets": offs, "empty": False,
-            "status": ["optimal"] * len(dirs), "verified_safe": safe}  # fmt: skip
-    pairs = [
-        {"agents": [i, j], "steps": [step], "seconds": 0.0, "verified_safe": safe}
-        for i, j in system.pairs
-    ]
+    step = StepEntry(dirs, tuple(offs), False, ("optimal",) * len(dirs), safe)
+    pairs = [PairEntry((i, j), (step,), 0.0, safe) for i, j in system.pairs]
     out = folder / "certificate.json"
     write_certificate(out, build_certificate(system, nets, paths, dirs, pairs))
     return out
@@ -160,7 +161,7 @@ def _proposal(rng: np.random.Generator, env: ShieldWrapper, kind: int) -> dict:
     if kind == 0:
         u = np.zeros((n, 2))
     elif kind == 1:
-        pos = env.unwrapped.core.state[0][:, :2]
+        pos = env.unwrapped.true_state[:, :2]
         u = -pos / np.linalg.norm(pos, axis=1, keepdims=True) + 0.3 * rng.uniform(-1, 1, (n, 2))
     else:
         u = (0.3, 1.5)[kind - 2] * rng.uniform(-1.0, 1.0, (n, 2))

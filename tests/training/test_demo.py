@@ -80,7 +80,7 @@ def test_quick_demo_summary_figures(quick_run):
     for k, st in enumerate(v["per_step"]):
         poly = entry.polygons[k]
         assert st["area"][0] == (None if poly is None else pytest.approx(poly.area))
-        raw = entry.raw["steps"][k]["status"]
+        raw = list(entry.steps[k].status)
         assert st["directions_time_limited"] == raw.count("time_limit")
     # RBPUA: sampled true members never leave the RBPOA; the hull is inside it
     r = s["rbpua"]
@@ -98,13 +98,13 @@ def test_quick_demo_summary_figures(quick_run):
         assert 0.0 <= ro["certified_fraction_multi"] <= ro["certified_fraction"] + 1e-12
         assert ro["collision_episodes"] <= ro["episodes"]
         assert ro["collision_episodes"] <= ro["collision_steps"] <= ro["steps"]
-        assert 0 <= ro["interventions"] <= ro["steps"]
+        assert 0 <= ro["intervention_rate"] <= 1
         if ro["shield_mode"] == "flag":
-            assert ro["interventions"] == 0 and ro["agent_interventions"] == 0
+            assert ro["intervention_rate"] == 0 and ro["agent_interventions"] == 0
         else:
             assert ro["collisions_after_guarded"] == 0
             assert (
-                ro["guarded_steps"] + ro["no_certified_option"] + ro["outside_domain"]
+                ro["guarded_steps"] + sum(ro["events"].values())
                 == (ro["steps"])
             )
     # the certified policies never collide right after a certified step

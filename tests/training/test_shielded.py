@@ -15,16 +15,19 @@ import numpy as np
 import pytest
 
 import rebar_env
+from training.callbacks import ShieldStatsCallback
 from training.cli import main
+from training.compare import compare_shielded
+from training.episodes import run_episodes
+from training.learners import RandomPolicy, resolve_policy
 from training.policies import load_policy_set
-from training.rollout import RandomPolicy, resolve_policy
-from training.shielded import (
-    ShieldedVecEnv,
-    ShieldStatsCallback,
-    compare_shielded,
-    shielded_rollouts,
-    train_rl_shielded,
-)
+from training.rl import train_rl_shielded
+from training.vec_env import ShieldedVecEnv
+
+
+def shielded_rollouts(scenario, policy, cert, mode, n, seed=0, **kw):
+    """The runner through the shield (the tests' shorthand)."""
+    return run_episodes(scenario, policy, n, seed, certificate=cert, mode=mode, **kw)
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 POLICIES = SHARED / "reference" / "rebar-policies" / "single_integrator"
@@ -100,6 +103,25 @@ def test_flag_mode_is_the_unshielded_env_and_certified_steps_are_safe(cert_path,
     assert m["steps"] == steps
     assert m["mean_return"] == pytest.approx(np.mean(returns))
     assert m["collision_rate"] == pytest.approx(np.mean(collided))
+    # and the runner without the shield sees exactly these episodes
+    plain = run_episodes(scenario, policy, 8, seed=5, progress=False)
+    for key in ("steps", "mean_return", "collision_rate", "goal_reach_rate", "mean_episode_length"):
+        assert plain[key] == m[key], key
+
+
+def test_rollout_and_evaluate_see_the_same_episodes(cert_path, tmp_path, capsys):
+    """The same seed: ``rebar rollout`` and the unshielded run of ``rebar evaluate`` agree on
+    every episode metric (one runner, one seeding scheme), for a random learner too."""
+    roll, ev = tmp_path / "roll.json", tmp_path / "ev.json"
+    common = ["--scenario", SCENARIO, "--episodes", "6", "--seed", "4", "--no-progress"]
+    assert main(["rollout", *common, "--policies", "random", "--out", str(roll)]) == 0
+    assert main(["evaluate", *common, "--policy", "random", "--shield", str(cert_path),
+                 "--out", str(ev)]) == 0  # fmt: skip
+    capsys.readouterr()
+    a, b = json.loads(roll.read_text()), json.loads(ev.read_text())["unshielded"]
+    for key in ("steps", "mean_return", "collision_rate", "goal_reach_rate",
+                "mean_episode_length", "mean_return_per_agent", "collision_steps"):  # fmt: skip
+        assert a[key] == b[key], key
 
 
 def test_shield_mode_random_learner_guarded_steps_never_collide(cert_path):

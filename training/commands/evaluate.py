@@ -1,9 +1,10 @@
 """``rebar evaluate``: a policy with and without the runtime shield, on the same seeded episodes.
 
-Without the shield means the :class:`shield.wrapper.ShieldWrapper` in ``flag`` mode (the actions
-pass through untouched; the certificate only reports which steps were certified); with the
-shield means ``shield`` mode (unsafe actions are replaced by the certified backup's). Both runs
-use the same episode seeds, so they start from the same states and see the same noise.
+Without the shield means the :class:`shield.runtime.wrapper.ShieldWrapper` in ``flag`` mode (the
+actions pass through untouched; the certificate only reports which steps were certified); with
+the shield means ``shield`` mode (unsafe actions are replaced by the certified backup's). Both
+runs use the episodes of :func:`training.episodes.run_episodes` for the seed, so they start from
+the same states and see the same noise (and ``rebar rollout`` with the same seed sees them too).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from training.commands._util import add_common, scenario_of, write_summary
 
 NAME = "evaluate"
 HELP = "evaluate a policy with and without the runtime shield (same episodes), table/JSON/plot"
+FLAGS = {"certificate": "--shield", "policies": "--shield"}
+"""Library fields -> this command's flags (error messages)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policy",
         required=True,
-        help="a policy directory, 'expert' (the scenario's), 'expert:<name>' or 'random' "
-        "(a uniform-random learner)",
+        help="a policy directory, 'expert' (the scenario's), 'expert:<name>', 'random' "
+        "(a uniform-random learner) or 'greedy' (straight to the goal)",
     )
     parser.add_argument(
         "--shield",
@@ -40,22 +43,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run both evaluations, print a table, write the JSON and optionally the plot."""
-    from training.rollout import resolve_policy
-    from training.shielded import compare_shielded, comparison_rows, plot_comparison
+    from training.compare import compare_shielded, comparison_rows, plot_comparison
+    from training.learners import resolve_policy
 
     if args.episodes < 1:
         raise ValueError(f"--episodes: need at least 1, got {args.episodes}")
     scenario = scenario_of(args)
     policy, description = resolve_policy(args.policy, scenario, seed=args.seed)
-    result = compare_shielded(
-        scenario,
-        policy,
-        args.shield,
-        args.episodes,
-        args.seed,
-        horizon=args.horizon,
-        progress=args.progress,
-    )
+    result = compare_shielded(scenario, policy, args.shield, args.episodes, args.seed,
+                              horizon=args.horizon, progress=args.progress)  # fmt: skip
     result["policy"] = description
     if args.plot:
         result["plot"] = str(plot_comparison(result, args.plot))

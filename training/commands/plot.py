@@ -29,20 +29,18 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from shield.certificate import check_policies, load_certificate
-    from shield.network import load_network
+    from shield.certificate import load_certificate, load_policies
     from shield.plot import plot_pair, save_figure
-    from shield.rbpua import area_ratio, rbpua_samples
+    from shield.verify.rbpua import area_ratio, rbpua_samples
 
     cert = load_certificate(args.certificate)
     system = cert.system
     nets = None
-    paths = [p["path"] for p in cert.data["policies"]]
-    if args.samples > 0 and all(p and Path(p).is_file() for p in paths):
-        nets = [load_network(p) for p in paths]
-        check_policies(cert, nets)
-    elif args.samples > 0:
-        print("policy files not found: plotting without RBPUA samples")
+    if args.samples > 0:
+        try:
+            nets = load_policies(cert)
+        except (FileNotFoundError, ValueError) as err:
+            print(f"plotting without RBPUA samples: {err}")
     entries = cert.entries[: args.pairs]
     if not entries:
         raise ValueError(f"{args.certificate}: the certificate has no pairs to plot")
@@ -50,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     rows = int(np.ceil(len(entries) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
     rng = np.random.default_rng(args.seed)
-    nsid = bool(cert.data["options"].get("next_state_in_domain", False))
+    nsid = bool(cert.options.get("next_state_in_domain", False))
     for ax, entry in zip(axes.flat, entries, strict=False):
         i, j = entry.agents
         samples = []

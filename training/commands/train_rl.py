@@ -1,7 +1,7 @@
 """``rebar train-rl``: PPO (SB3) with a ReLU actor, exported in the verifier's format.
 
 With ``--shield cert.json`` PPO trains with the runtime shield in the loop
-(:func:`training.shielded.train_rl_shielded`): the shield statistics go to the SB3 log under
+(:func:`training.rl.train_rl_shielded`): the shield statistics go to the SB3 log under
 ``shield/...`` (``<out>/progress.csv``) and to ``summary.json``. PPO's buffer holds the action
 the policy *proposed* (sampled), not the one the shield applied: the likelihood ratio of PPO is
 only valid for actions drawn from the policy; the override is part of the environment.
@@ -13,12 +13,14 @@ import argparse
 from pathlib import Path
 
 from training.commands._util import add_common, int_list, scenario_of, table, write_summary
+from training.episodes import run_episodes
 from training.policies import load_policy_set
-from training.rl import RLConfig, train_rl
-from training.rollout import evaluate
+from training.rl import RLConfig, train_rl, train_rl_shielded
 
 NAME = "train-rl"
 HELP = "train a parameter-shared PPO policy with a verifiable ReLU actor"
+FLAGS = {"certificate": "--shield", "policies": "--shield"}
+"""Library fields -> this command's flags (error messages)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,9 +81,9 @@ def run(args: argparse.Namespace) -> int:
         progress=args.progress,
     )
     if args.shield:
-        from training.shielded import open_certificate, shielded_rollouts, train_rl_shielded
+        from shield.certificate import open_certificate
 
-        cert = open_certificate(args.shield, scenario)  # fail before building anything
+        cert = open_certificate(args.shield, scenario.system, f"scenario {scenario.name!r}")
         _, policies, summary = train_rl_shielded(
             scenario,
             args.shield,
@@ -94,17 +96,17 @@ def run(args: argparse.Namespace) -> int:
     else:
         _, policies, summary = train_rl(scenario, config, out, init=init)
     if args.eval_episodes > 0 and args.shield:
-        summary["evaluation_shielded"] = shielded_rollouts(
+        summary["evaluation_shielded"] = run_episodes(
             scenario,
             policies,
-            cert,
-            "shield",
             args.eval_episodes,
             seed=args.seed + 1,
+            certificate=cert,
+            mode="shield",
             progress=args.progress,
         )
     if args.eval_episodes > 0:
-        summary["evaluation"] = evaluate(
+        summary["evaluation"] = run_episodes(
             scenario,
             load_policy_set(out, scenario.system),
             args.eval_episodes,

@@ -23,6 +23,8 @@ import sys
 
 NAME = "verify"
 HELP = "verify a policy set with ReBAR-MA (every agent pair, in parallel); write a certificate"
+FLAGS = {"networks": "--policies", "policies": "--policies", "steps": "--steps"}
+"""Library fields -> this command's flags (error messages)."""
 
 
 def _positive_int(text: str) -> int:
@@ -134,9 +136,9 @@ def run(args: argparse.Namespace) -> int:
     """Verify, print a per-pair table, write the certificate (rewritten after every pair)."""
     from rebar_env.geometry import unit_directions
     from rebar_env.scenarios import make_scenario
+    from shield.errors import ResumeError
     from shield.network import load_network
-    from shield.parallel import PairCache, VerifyOptions, parse_pairs, run_verification
-    from shield.rebar import polygon_from_offsets
+    from shield.verify import PairCache, VerifyOptions, parse_pairs, run_verification
 
     if args.backend != "ray" and args.address is not None:
         raise ValueError("--address: only with --backend ray")
@@ -161,31 +163,32 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume, backend=args.backend, workers=args.workers,
             address=args.address, cache=cache, progress=not args.no_progress,
         )  # fmt: skip
+    except ResumeError as err:
+        raise ValueError(f"--resume: {err.message}; use another --out or drop --resume") from None
     except KeyboardInterrupt:
         print(f"interrupted: the finished pairs are in {args.out}; run again with --resume "
               "to verify the rest", file=sys.stderr)  # fmt: skip
         return 130
     for note in report.notes:
         print(note, file=sys.stderr)
-    data = report.certificate
+    cert = report.certificate
     source = {o.agents: o.source for o in report.outcomes}
     print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<19} "
           f"{'from':<9} verdict")  # fmt: skip
-    for entry in data["pairs"]:
-        agents = tuple(entry["agents"])
-        st = entry["steps"][0]
-        poly = None if st["empty"] else polygon_from_offsets(st["directions"], st["offsets"])
-        area = "empty" if st["empty"] else ("unbounded" if poly is None else f"{poly.area:.3f}")
-        status = status_summary(st["status"], st["empty"])
-        verdict = "SAFE" if entry["verified_safe"] else "not verified"
-        binaries = st.get("profile", {}).get("binaries", "")
-        print(f"{str(agents):>8} {entry['seconds']:8.1f} {binaries:>9} {area:>9}  "
-              f"{status:<19} {source.get(agents, '?'):<9} {verdict}")  # fmt: skip
-        for k, later in enumerate(entry["steps"][1:], start=2):
-            p = None if later["empty"] else polygon_from_offsets(D, later["offsets"])
-            a = "empty" if later["empty"] else ("unbounded" if p is None else f"{p.area:.3f}")
-            print(f"{'':>8} step {k}: area {a}, inside collision set: {later['verified_safe']}")
-    statuses = [st for e in data["pairs"] for step in e["steps"] for st in step["status"]]
+    for entry in cert.entries:
+        st = entry.steps[0]
+        poly = st.polygon
+        area = "empty" if st.empty else ("unbounded" if poly is None else f"{poly.area:.3f}")
+        status = status_summary(list(st.status), st.empty)
+        verdict = "SAFE" if entry.verified_safe else "not verified"
+        binaries = "" if st.profile is None else st.profile.binaries
+        print(f"{str(entry.agents):>8} {entry.seconds:8.1f} {binaries:>9} {area:>9}  "
+              f"{status:<19} {source.get(entry.agents, '?'):<9} {verdict}")  # fmt: skip
+        for k, later in enumerate(entry.steps[1:], start=2):
+            p = later.polygon
+            a = "empty" if later.empty else ("unbounded" if p is None else f"{p.area:.3f}")
+            print(f"{'':>8} step {k}: area {a}, inside collision set: {later.verified_safe}")
+    statuses = [st for e in cert.entries for step in e.steps for st in step.status]
     if "time_limit" in statuses:
         print(f"directions: {statuses.count('time_limit')} of {len(statuses)} MILPs stopped at "
               "--time-limit; their offsets are dual bounds (sound, looser). For policies that "
@@ -195,12 +198,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"directions: {statuses.count('implied')} of {len(statuses)} implied by their two "
               "neighbours' offsets, without a MILP (at most 1e-4 below the optimum)")  # fmt: skip
     n_all = len(system.pairs)
-    print(f"pairs: {len(data['pairs'])}/{n_all} in the certificate ({report.count('computed')} "
+    print(f"pairs: {len(cert.entries)}/{n_all} in the certificate ({report.count('computed')} "
           f"computed, {report.count('cached')} cached, {report.count('resumed')} resumed) in "
           f"{report.seconds:.1f} s [{report.backend}"
           f"{'' if report.workers is None else f', {report.workers} workers'}]")  # fmt: skip
-    if not data["complete"]:
+    if not cert.complete:
         print("certificate incomplete: verify the other pairs (e.g. with --resume) for a "
               "system verdict")  # fmt: skip
-    print(f"system verified safe: {data['verified_safe']}  ->  {args.out}")
+    print(f"system verified safe: {cert.verified_safe}  ->  {args.out}")
     return 0

@@ -1,14 +1,14 @@
 """The linear pieces of a pair model, and a local search over them for good members of the set.
 
-Fixing every binary of a :class:`~shield.milp.PairModel` (every hidden neuron's phase and every
-control's clip) leaves an LP: the best point of one *linear piece* of the two policies for a
+Fixing every binary of a :class:`~shield.verify.milp.PairModel` (every hidden neuron's phase and
+every control's clip) leaves an LP: the best point of one *linear piece* of the two policies for a
 direction ``c``. :class:`PieceSearch` solves such LPs and walks from piece to piece: from a
 point, to the best point of its piece, then across a neuron that sits on its threshold to the
 neighbouring piece while that improves ``c . (p_j - p_i)``.
 
-It only ever finds feasible points, never bounds: :mod:`shield.search` uses it for the MILPs'
-starting points, :mod:`shield.cells` for members of the set, which bound each exact minimum from
-above (there every point is checked again with the real policies before it counts).
+It only ever finds feasible points, never bounds: :mod:`shield.verify.search` uses it for the MILPs'
+starting points, :mod:`shield.verify.cells` for members of the set, which bound each exact minimum
+from above (there every point is checked again with the real policies before it counts).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shield.highs import new_highs
-from shield.milp import PairModel
+from shield.verify.milp import PairModel
 
 __all__ = ["PieceSearch", "POLISH_MOVES"]
 

@@ -1,15 +1,15 @@
 """Sound bounds on the neurons of a ReLU policy: interval arithmetic and LP-based tightening.
 
-Two tools feed the MILP encoding (:mod:`shield.milp`) with per-neuron pre-activation bounds
+Two tools feed the MILP encoding (:mod:`shield.verify.milp`) with per-neuron pre-activation bounds
 ``l <= z <= u``:
 
 * :func:`interval_bounds` propagates a box of inputs through ``z = W x + b`` and ``relu`` layer by
   layer (exact interval arithmetic of an affine map, widened by :func:`widen` to cover rounding);
 * :func:`safe_lp_lower_bound` turns *any* vector of row multipliers of an LP into a rigorous lower
   bound on the LP's optimum (weak duality evaluated with interval reasoning, Neumaier & Shcherbina
-  2004). The optimisation-based bound tightening (OBBT) in :mod:`shield.milp` feeds it the duals
-  HiGHS returns, so a tightened bound never relies on the LP having been solved exactly: a wrong
-  or inaccurate dual only makes the bound looser, never unsound.
+  2004). The optimisation-based bound tightening (OBBT) in :mod:`shield.verify.pair_bounds` feeds it
+  the duals HiGHS returns, so a tightened bound never relies on the LP having been solved exactly: a
+  wrong or inaccurate dual only makes the bound looser, never unsound.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "affine_bounds",
     "interval_bounds",
-    "offset_margin",
     "safe_lp_lower_bound",
     "widen",
     "BOUND_ABS_TOL",
@@ -31,22 +30,6 @@ BOUND_ABS_TOL = 1e-6
 """Absolute widening of every bound produced by an LP (covers the LP's feasibility tolerances)."""
 BOUND_REL_TOL = 1e-6
 """Relative widening of every bound produced by an LP."""
-
-
-def offset_margin(bound: float) -> float:
-    """The amount subtracted from a MIP dual bound before it is reported as an offset.
-
-    HiGHS accepts a point as feasible when every row is violated by at most the primal feasibility
-    tolerance (1e-7, and 1e-6 for the MIP feasibility tolerance on integrality), so the LP bounds
-    it proves hold for a slightly enlarged feasible set. Moving a feasible point of the true model
-    by ``t`` per row changes the objective ``c . (p_j - p_i)`` (``|c| = 1``) by at most about ``t``
-    times the largest coefficient norm of the rows that fix the positions (the dynamics rows have
-    coefficients of order 1-10 in our models). ``1e-6 (1 + |bound|)`` covers this with a factor of
-    ~10 to spare and stays three orders of magnitude below the 1e-3 the offsets are reported to.
-
-    :param bound: the dual bound.
-    """
-    return 1e-6 * (1.0 + abs(bound))
 
 
 def widen(

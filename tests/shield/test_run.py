@@ -1,4 +1,5 @@
-"""ReBAR-MA at scale (:mod:`shield.parallel`): backends, resume, cache, ``--pairs``.
+"""ReBAR-MA at scale (:mod:`shield.verify.run`, ``backends``, ``cache``): backends, resume, cache,
+``--pairs``.
 
 Small policies (one hidden layer of 4 ReLUs reading the joint state of ``circle-swap`` with three
 agents) keep each pair well under a second; 8 directions. The serial run in this process is the
@@ -21,18 +22,15 @@ import pytest
 
 from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
-from shield.certificate import load_certificate
+from shield.certificate import load_certificate, strip_timings
+from shield.errors import InputError
 from shield.network import ReLUNetwork, save_network
-from shield.parallel import (
-    PairCache,
-    VerifyOptions,
-    pair_cache_key,
-    parse_pairs,
-    run_verification,
-    strip_timings,
-    verify_pairs,
-)
-from shield.rebar import verify_pair
+from shield.verify.backends import verify_pairs
+from shield.verify.cache import PairCache, pair_cache_key
+from shield.verify.inputs import parse_pairs
+from shield.verify.options import VerifyOptions
+from shield.verify.rebar import verify_pair
+from shield.verify.run import run_verification
 from training.cli import main
 
 N = 3
@@ -62,8 +60,8 @@ def setup(tmp_path_factory):
     return {"root": root, "system": system, "nets": nets, "paths": paths, "D": D, "ref": ref}
 
 
-def _strip(data: dict) -> dict:
-    return strip_timings(data)
+def _strip(cert) -> dict:
+    return strip_timings(cert)
 
 
 # -- --pairs -------------------------------------------------------------------------------------
@@ -92,9 +90,9 @@ def test_parse_pairs_valid():
     ],
 )
 def test_parse_pairs_errors(spec, message):
-    with pytest.raises(ValueError, match="--pairs") as err:
+    with pytest.raises(InputError) as err:
         parse_pairs(spec, 4)
-    assert message in str(err.value)
+    assert err.value.field == "pairs" and message in str(err.value)
 
 
 def test_cli_rejects_bad_pairs(setup, tmp_path, capsys):
@@ -117,7 +115,7 @@ def test_serial_reference_is_a_complete_certificate(setup):
     assert ref.pairs("computed") == setup["system"].pairs
     # the same offsets as verify_pair itself
     direct = verify_pair(setup["system"], setup["nets"], 0, 2, setup["D"])
-    assert cert.pair(0, 2).raw["steps"][0]["offsets"] == direct.steps[0].offsets
+    assert list(cert.pair(0, 2).steps[0].offsets) == direct.steps[0].offsets
 
 
 def test_process_pool_gives_the_serial_certificate(setup, tmp_path):
@@ -133,9 +131,9 @@ def test_verify_pairs_subset_any_order(setup):
     out = verify_pairs(setup["system"], setup["nets"], setup["D"], [(1, 2), (0, 1)],
                        backend="process", workers=2)  # fmt: skip
     assert list(out) == [(0, 1), (1, 2)]
-    ref = {tuple(p["agents"]): p for p in setup["ref"].certificate["pairs"]}
+    ref = {e.agents: e for e in setup["ref"].certificate.entries}
     for pair, entry in out.items():
-        assert entry["steps"][0]["offsets"] == ref[pair]["steps"][0]["offsets"]
+        assert entry.steps[0].offsets == ref[pair].steps[0].offsets
 
 
 @pytest.mark.slow
@@ -149,7 +147,7 @@ def test_ray_gives_the_serial_certificate(setup, tmp_path):
     finally:
         ray.shutdown()
     assert rep.pairs("computed") == setup["system"].pairs
-    assert _strip(load_certificate(tmp_path / "ray.json").data) == _strip(setup["ref"].certificate)
+    assert _strip(load_certificate(tmp_path / "ray.json")) == _strip(setup["ref"].certificate)
 
 
 # -- resume --------------------------------------------------------------------------------------
@@ -167,8 +165,8 @@ def test_resume_after_a_partial_run_recomputes_nothing(setup, tmp_path):
     assert rep.pairs("computed") == [(0, 1), (1, 2)]
     final = load_certificate(out)
     # the resumed pair is the very entry of the first run (its timings too)
-    assert final.pair(0, 2).raw == first.certificate["pairs"][0]
-    assert final.complete and _strip(final.data) == _strip(setup["ref"].certificate)
+    assert final.pair(0, 2).to_dict() == first.certificate.entries[0].to_dict()
+    assert final.complete and _strip(final) == _strip(setup["ref"].certificate)
     # resuming a complete certificate computes nothing
     again = run_verification(setup["system"], setup["nets"], setup["paths"], setup["D"], out,
                              resume=True)  # fmt: skip
@@ -195,31 +193,31 @@ def test_killed_run_keeps_finished_pairs_and_resumes(setup, tmp_path):
     killed = load_certificate(out)  # atomic writes: always a valid file
     done = killed.pairs
     assert 1 <= len(done) <= 2, "the run should have been killed after its first pair"
-    before = {p: killed.pair(*p).raw for p in done}
+    before = {p: killed.pair(*p).to_dict() for p in done}
     rep = run_verification(setup["system"], setup["nets"], setup["paths"], setup["D"], out,
                            resume=True, backend="serial")  # fmt: skip
     assert rep.pairs("resumed") == done
     assert sorted(rep.pairs("computed") + done) == setup["system"].pairs
     final = load_certificate(out)
-    assert all(final.pair(*p).raw == before[p] for p in done)
-    assert _strip(final.data) == _strip(setup["ref"].certificate)
+    assert all(final.pair(*p).to_dict() == before[p] for p in done)
+    assert _strip(final) == _strip(setup["ref"].certificate)
 
 
 def test_interrupted_pool_keeps_finished_pairs(setup, tmp_path, monkeypatch):
     """A KeyboardInterrupt (Ctrl-C) in the parent stops the workers and keeps what finished."""
-    import shield.parallel as par
+    import shield.verify.run as run
 
     out = tmp_path / "cert.json"
-    real = par.write_certificate
+    real = run.write_certificate
     writes = []
 
-    def write_then_interrupt(path, data):
-        real(path, data)
-        writes.append(len(data["pairs"]))
-        if len(data["pairs"]) == 1:
+    def write_then_interrupt(path, cert):
+        real(path, cert)
+        writes.append(len(cert.entries))
+        if len(cert.entries) == 1:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(par, "write_certificate", write_then_interrupt)
+    monkeypatch.setattr(run, "write_certificate", write_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         run_verification(setup["system"], setup["nets"], setup["paths"], setup["D"], out,
                          backend="process", workers=2)  # fmt: skip
@@ -260,7 +258,7 @@ def test_cli_pairs_then_resume(setup, tmp_path, capsys):
     assert main([*base, "--resume"]) == 0
     text = capsys.readouterr().out
     assert "(2 computed, 0 cached, 1 resumed)" in text
-    assert _strip(load_certificate(out).data) == _strip(setup["ref"].certificate)
+    assert _strip(load_certificate(out)) == _strip(setup["ref"].certificate)
     # a certificate for other policies is refused with a clear error
     other = tmp_path / "other.npz"
     save_network(tiny_net(77, setup["system"].joint_state_dim), other)
@@ -293,8 +291,8 @@ def test_other_policies_do_not_enter_a_pair(setup):
     system, D = setup["system"], setup["D"]
     changed = list(setup["nets"])
     changed[2] = tiny_net(5, system.joint_state_dim)
-    res = verify_pair(system, changed, 0, 1, D).to_dict()
-    ref = setup["ref"].certificate["pairs"][0]
+    res = verify_pair(system, changed, 0, 1, D).entry().to_dict()
+    ref = setup["ref"].certificate.entries[0].to_dict()
     assert ref["agents"] == [0, 1]
     assert _strip({"pairs": [res]}) == _strip({"pairs": [ref]})
 
@@ -313,7 +311,7 @@ def test_cache_hits_identical_pairs_and_misses_changed_policies(setup, tmp_path)
     second = run_verification(system, nets, paths, D, tmp_path / "b.json", cache=cache,
                               backend="process", workers=2)  # fmt: skip
     assert second.count("cached") == 3 and second.count("computed") == 0
-    assert second.certificate["pairs"] == first.certificate["pairs"]
+    assert second.certificate.to_dict()["pairs"] == first.certificate.to_dict()["pairs"]
     # agent 2 retrained: exactly the pairs involving it are recomputed
     changed = list(nets)
     changed[2] = tiny_net(5, system.joint_state_dim)
@@ -321,7 +319,7 @@ def test_cache_hits_identical_pairs_and_misses_changed_policies(setup, tmp_path)
                              backend="serial")  # fmt: skip
     assert third.pairs("cached") == [(0, 1)]
     assert third.pairs("computed") == [(0, 2), (1, 2)]
-    assert third.certificate["policies"][2]["sha256"] == changed[2].sha256()
+    assert third.certificate.policies[2].sha256 == changed[2].sha256()
     # other options: a miss
     fourth = run_verification(system, nets, paths, D, tmp_path / "d.json", cache=cache,
                               pairs=[(0, 1)], options=VerifyOptions(obbt=False))  # fmt: skip
@@ -366,12 +364,42 @@ def test_bad_inputs_are_named(setup):
 
 def test_worker_refuses_another_verifier_version(setup):
     """A worker that imported other verifier sources than its parent does not compute the pair."""
-    import shield.parallel as par
+    import shield.verify.backends as backends
 
-    ctx = par._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
-                       source_hash="0" * 64)  # fmt: skip
+    ctx = backends._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
+                            source_hash="0" * 64)  # fmt: skip
     with pytest.raises(RuntimeError, match="another version of the verifier"):
-        par._solve(ctx, 0, 1, None)
-    ok = par._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
-                      source_hash=par.verifier_source_hash())  # fmt: skip
-    assert par._solve(ok, 0, 1, None)["agents"] == [0, 1]
+        backends._solve(ctx, 0, 1, None)
+    ok = backends._Context(setup["system"], tuple(setup["nets"]), setup["D"], VerifyOptions(),
+                           source_hash=backends.verifier_source_hash())  # fmt: skip
+    assert backends._solve(ok, 0, 1, None).agents == (0, 1)
+
+
+def test_cache_key_covers_every_module_the_verifier_imports():
+    """The source hash is computed from the import graph: every module of shield/verify/ is in it,
+    and so is every module of shield/ and rebar_env/ loaded in a fresh process that verifies a
+    pair; the runtime shield is not (it cannot change a pair)."""
+    from shield.verify.cache import verifier_sources
+
+    files = {p.relative_to(ROOT).as_posix() for p in verifier_sources()}
+    verify_dir = sorted((ROOT / "shield" / "verify").glob("*.py"))
+    assert {p.relative_to(ROOT).as_posix() for p in verify_dir} <= files
+    assert "shield/verify/pieces.py" in files and "rebar_env/system.py" in files
+    assert not any(f.startswith("shield/runtime/") for f in files)
+    code = (
+        "import sys, numpy as np\n"
+        "from rebar_env import make_scenario, unit_directions\n"
+        "from shield.network import ReLUNetwork\n"
+        "from shield.verify.rebar import verify_pair\n"
+        "s = make_scenario('rvo-pair-si').system\n"
+        "n = ReLUNetwork((np.full((3, 8), 0.1), np.ones((2, 3))), (np.zeros(3), np.zeros(2)))\n"
+        "verify_pair(s, [n, n], 0, 1, unit_directions(4))\n"
+        "print('\\n'.join(m.__file__ for m in list(sys.modules.values())\n"
+        "                if getattr(m, '__file__', None)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True).stdout
+    loaded = {Path(f).resolve() for f in out.split()}
+    ours = {p.relative_to(ROOT).as_posix() for p in loaded
+            if p.is_relative_to(ROOT / "shield") or p.is_relative_to(ROOT / "rebar_env")}
+    assert ours and ours <= files, sorted(ours - files)

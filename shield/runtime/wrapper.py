@@ -49,11 +49,13 @@ from numpy.typing import NDArray
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from rebar_env.system import POSITION, MultiAgentSystem
-from shield.certificate import Certificate, check_policies, load_certificate
-from shield.network import NetworkStack, ReLUNetwork, load_network
-from shield.online import OnlineChecker, PairSets, _pair_difference, pair_sets_from_certificate
+from shield.certificate import PairSets, check_policies, load_policies, open_certificate
+from shield.errors import InputError
+from shield.network import ReLUNetwork
+from shield.runtime.online import OnlineChecker
+from shield.runtime.stack import NetworkStack
 
-__all__ = ["ShieldWrapper", "MODES", "load_certified_policies"]
+__all__ = ["MODES", "ShieldWrapper"]
 
 MODES = ("flag", "shield")
 RBPOA_COLOR = (255, 150, 0, 70)
@@ -67,7 +69,8 @@ class ShieldWrapper(BaseParallelWrapper):
     :param certificate: a :class:`shield.certificate.Certificate` or a path to one.
     :param mode: ``"flag"`` (pass actions through, report) or ``"shield"`` (override unsafe ones).
     :param backup: the verified policies, one :class:`ReLUNetwork` per agent; by default loaded
-        from the paths recorded in the certificate. Their hashes must match the certificate.
+        from the paths recorded in the certificate (:func:`shield.certificate.load_policies`).
+        Their hashes must match the certificate.
     :param horizon: steps ahead to certify (``1..`` the certificate's steps; default: all).
     :param intervention_penalty: subtracted from an agent's reward on steps it was overridden.
     :param backend: online check backend, ``"exact"`` or ``"highs"``.
@@ -95,24 +98,12 @@ class ShieldWrapper(BaseParallelWrapper):
         super().__init__(env)
 
         if mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
-        cert = certificate
-        if not isinstance(cert, Certificate):
-            cert = load_certificate(certificate)
+            raise InputError("mode", f"expected one of {MODES}, got {mode!r}")
         base = env.unwrapped
         self._base = base
         self._direct = env is base  # the env itself: controls go to it as an array
         system: MultiAgentSystem = base.system
-        if cert.system.measurement != system.measurement:
-            raise ValueError(
-                f"certificate: verified for the {cert.system.measurement!r} measurement model but "
-                f"the env uses {system.measurement!r}"
-            )
-        if cert.system != system:
-            raise ValueError(
-                "certificate: its system description (dynamics, limits, domain, noise or "
-                "collision set) differs from the env's; re-verify for this env"
-            )
+        cert = open_certificate(certificate, system)
         self.certificate = cert
         self.mode = mode
         self.backend = backend
@@ -121,16 +112,16 @@ class ShieldWrapper(BaseParallelWrapper):
         self.intervention_penalty = float(intervention_penalty)
         if not cert.complete:
             missing = sorted(set(system.pairs) - set(cert.pairs))
-            raise ValueError(f"certificate: incomplete, pairs {missing[:5]} are not verified")
-        self.checker = cert.checker()
+            raise InputError("certificate", f"incomplete, pairs {missing[:5]} are not verified")
+        self.checker = OnlineChecker.from_certificate(cert)
         n_steps = self.checker.n_steps
         self.horizon = n_steps if horizon is None else int(horizon)
         if not 1 <= self.horizon <= n_steps:
-            raise ValueError(f"horizon: the certificate covers 1..{n_steps} steps, got {horizon}")
-        self.backup = list(backup) if backup is not None else load_certified_policies(cert)
+            raise InputError("horizon", f"the certificate covers 1..{n_steps} steps, got {horizon}")
+        self.backup = list(backup) if backup is not None else load_policies(cert)
         check_policies(cert, self.backup)
         self._backup_stack = NetworkStack(self.backup)
-        self._backup_stacked = self._backup_stack._stacked
+        self._backup_stacked = self._backup_stack.stacked
         # The shield's prediction test: step 1 the collision set, step 2 the one-step RBPOA.
         collision = (-system.collision.H, -system.collision.d)
         self._predict = OnlineChecker(
@@ -138,23 +129,16 @@ class ShieldWrapper(BaseParallelWrapper):
             [
                 PairSets(sets.agents, (collision[0], sets.directions[0]),
                          (collision[1], sets.offsets[0]), (False, sets.empty[0]))
-                for sets in pair_sets_from_certificate(cert)
+                for sets in cert.pair_sets()
             ],
         )  # fmt: skip
         self._system = system
         self._pi = np.array([p[0] for p in self.checker.pairs])
         self._pj = np.array([p[1] for p in self.checker.pairs])
-        self._pair_diff = _pair_difference(self._pi, self._pj, system.n_agents)
         a_pos = np.abs(system.A[:, POSITION, :])  # (N, 2, 4)
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self._next_radius = growth[self._pi] + growth[self._pj]
         self._next_state_radius = np.einsum("nij,nj->ni", np.abs(system.A), system.eps)
-        # identical agents (the usual case): one matrix product per step instead of einsums
-        same = all(
-            np.array_equal(m[0], m[k]) for m in (system.A, system.B, system.c)
-            for k in range(system.n_agents)
-        )  # fmt: skip
-        self._shared_dynamics = (system.A[0].T, system.B[0].T, system.c[0]) if same else None
         self._known_in_domain = False
         self._predict_hits = self._predict.box_tester(self._next_radius, steps=2)
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
@@ -171,8 +155,8 @@ class ShieldWrapper(BaseParallelWrapper):
         self._u_low, self._u_high = system.u_low, system.u_high
         self._domain_sign = np.array([-1.0, 1.0])[:, None, None]  # (2, 1, 1)
         self._domain_bound = np.stack([-system.x_low, system.x_high])  # (2, N, 4)
-        # the accept path's compiled kernel (shield.kernels.proposal_clear): C-contiguous arrays
-        from shield.kernels import proposal_clear
+        # the accept path's compiled kernel (runtime.kernels.proposal_clear): C-contiguous arrays
+        from shield.runtime.kernels import proposal_clear
 
         self._proposal_clear = proposal_clear
         f64 = np.ascontiguousarray
@@ -219,7 +203,7 @@ class ShieldWrapper(BaseParallelWrapper):
             or len(actions) != len(agents)
             or not np.isfinite(proposed).all()
         ):
-            self._base._controls(actions)  # the env's own check raises, naming the agent
+            self._base.action_array(actions)  # the env's own check raises, naming the agent
             raise ValueError("actions: expected one finite control of shape (2,) per agent")
         applied, switched, event = proposed, self._no_switch, None
         # Wrapping the env itself, with the episode running, the applied array goes to the env
@@ -241,7 +225,7 @@ class ShieldWrapper(BaseParallelWrapper):
                 self._next_in_domain = self._all_in_domain(nxt)
             next_in_domain = self._next_in_domain
         if direct:
-            obs, rewards, terms, truncs, infos = self._base._step_controls(applied[None])
+            obs, rewards, terms, truncs, infos = self._base.step_array(applied[None])
         else:
             obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
@@ -255,13 +239,26 @@ class ShieldWrapper(BaseParallelWrapper):
             t["interventions"] += 1
             t["agent_interventions"] += int(switched.sum())
         t["no_certified_option"] += event == "no_certified_option"
-        t["collisions"] += bool(self._base.core.pair_collided[0].any())
+        t["collisions"] += bool(self._base.pair_collisions.any())
         self._observe()
         infos = self._annotate(infos, proposed, applied, switched, event)
         if not self.env.agents:  # the episode ended (terminated or truncated)
             for a in infos:
                 infos[a]["shield_episode"] = dict(t)
         return obs, rewards, terms, truncs, infos
+
+    @property
+    def certified_pairs(self) -> NDArray[np.bool_]:
+        """Per pair (in :attr:`MultiAgentSystem.pairs` order), whether the current uncertain state
+        is certified for it: ``(P,)`` bool, a copy (``False`` everywhere before ``reset``)."""
+        if self._certified is None:
+            return np.zeros(len(self.checker.pairs), dtype=bool)
+        return self._certified.copy()
+
+    @property
+    def outside_domain(self) -> bool:
+        """The current measurement does not prove the true state is in X (nothing certified)."""
+        return bool(self._outside)
 
     def render(self):
         base = self.env.unwrapped
@@ -283,7 +280,7 @@ class ShieldWrapper(BaseParallelWrapper):
     # -- the check ----------------------------------------------------------------------------
     def _measurement(self) -> NDArray[np.float64]:
         """The float64 measurement used for the check (agent 0's under independent noise)."""
-        return self._base.core.measured[0, 0]  # the core replaces, never mutates, its arrays
+        return self._base.measurement[0]  # a view: the env replaces, never mutates, its arrays
 
     def _observe(self) -> None:
         start = time.perf_counter()
@@ -305,7 +302,7 @@ class ShieldWrapper(BaseParallelWrapper):
         t["certified_steps"] = t.get("certified_steps", 0) + self._all_certified
 
     def _backup_actions(self) -> NDArray[np.float64]:
-        measured = self._base.core.measured[0]  # (M, N, 4): M = 1 shared, N independent
+        measured = self._base.measurement  # (M, N, 4): M = 1 shared, N independent
         inputs = measured.reshape(measured.shape[0], -1)
         if not self._backup_stacked:  # one call per network: one input row each
             inputs = np.broadcast_to(inputs, (self._system.n_agents, inputs.shape[1]))
@@ -314,20 +311,12 @@ class ShieldWrapper(BaseParallelWrapper):
         return np.maximum(u, self._u_low, out=u)
 
     def _next_state(self, y: NDArray, u: NDArray, clipped: bool = False) -> NDArray[np.float64]:
-        """``A y + B clip(u) + c`` for every agent: the centre of the next-state box.
+        """``A y + B clip(u) + c`` for every agent (:meth:`MultiAgentSystem.step`): the centre of
+        the next-state box.
 
         :param clipped: ``u`` is already in U (skips the clip).
         """
-        if not clipped:
-            u = np.minimum(u, self._u_high)  # == clip(u, U) for u without NaN, as the core does
-            np.maximum(u, self._u_low, out=u)
-        if self._shared_dynamics is None:
-            return self._system.step(y, u)
-        a_t, b_t, c = self._shared_dynamics
-        nxt = y @ a_t
-        nxt += u @ b_t
-        nxt += c
-        return nxt
+        return self._system.step(y, u, clipped=clipped)
 
     def _predicted_in_domain(self, y: NDArray, u: NDArray, nxt=None) -> NDArray[np.bool_]:
         """Per agent: the exact next-state box (noise of ``y`` propagated) lies inside X."""
@@ -348,9 +337,9 @@ class ShieldWrapper(BaseParallelWrapper):
         return bool(np.logical_and.reduce(both <= self._domain_bound, axis=None))
 
     def _pair_centers(self, nxt: NDArray) -> NDArray[np.float64]:
-        """``p_j - p_i`` of every pair, ``(P, 2)``, by one product (exact: see
-        :func:`shield.online._pair_difference`)."""
-        return self._pair_diff @ nxt[:, POSITION]
+        """``p_j - p_i`` of every pair, ``(P, 2)`` (the checker's pairs are the system's, in
+        order: the certificate is complete)."""
+        return self._system.relative_positions(nxt)
 
     def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
         """Pairs whose predicted next relative-position box meets the collision set or RBPOA.
@@ -458,21 +447,3 @@ class ShieldWrapper(BaseParallelWrapper):
                     "event": event,
                 }
         return infos
-
-
-def load_certified_policies(certificate: Certificate) -> list[ReLUNetwork]:
-    """Load the policies from the paths recorded in ``certificate`` (hashes checked).
-
-    :raises ValueError: a policy was verified from memory (no path) or its hash differs.
-    :raises FileNotFoundError: a recorded path no longer exists.
-    """
-    nets = []
-    for a, entry in enumerate(certificate.data["policies"]):
-        path = entry.get("path")
-        if not path:
-            raise ValueError(
-                f"certificate: policy of agent {a} has no path; pass backup=[...] explicitly"
-            )
-        nets.append(load_network(path, input_dim=certificate.system.joint_state_dim))
-    check_policies(certificate, nets)
-    return nets

@@ -108,14 +108,14 @@ def closed_loop_step(
     agents: Sequence[int],
 ) -> NDArray[np.float64]:
     """Next states of ``agents`` (``(n, len(agents), nx)``) from true joint states ``s`` (``(n, N,
-    nx)``), the policy of ``agents[k]`` seeing ``measurements[k]`` (``(n, N * nx)``)."""
-    flat, nx = s.reshape(s.shape[0], -1), system.state_dim
-    out = np.empty((s.shape[0], len(agents), nx))
+    nx)``), the policy of ``agents[k]`` seeing ``measurements[k]`` (``(n, N * nx)``), by the
+    system's own dynamics step (:meth:`MultiAgentSystem.step`; the other agents' rows are not
+    used)."""
+    agents = list(agents)
+    u = np.zeros(s.shape[:-1] + (system.control_dim,))
     for k, a in enumerate(agents):
-        u = np.clip(networks[a](measurements[k]), system.u_low[a], system.u_high[a])
-        out[:, k] = (flat[:, a * nx : (a + 1) * nx] @ system.A[a].T + u @ system.B[a].T
-                     + system.c[a])  # fmt: skip
-    return out
+        u[:, a] = networks[a](measurements[k])
+    return system.step(s, u)[:, agents]
 
 
 def reaches_target(

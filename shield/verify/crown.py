@@ -4,9 +4,9 @@
 each unstable neuron ``relu(z)``, ``l < 0 < u``, is enclosed between the lines ``a z`` (``a = 1``
 if ``u > -l``, else ``0``) and ``u (z - l) / (u - l)``; every layer's pre-activation bounds are
 obtained by propagating its own rows backwards through the relaxations of the layers below down to
-the input box. It is much tighter than interval arithmetic (:func:`shield.bounds.interval_bounds`)
-where many inputs are wide but carry small weights, and it runs over a batch of boxes in a few
-numpy products.
+the input box. It is much tighter than interval arithmetic
+(:func:`shield.verify.bounds.interval_bounds`) where many inputs are wide but carry small weights,
+and it runs over a batch of boxes in a few numpy products.
 
 Rounding: every bound is widened by ``1e-9 (1 + m)``, ``m`` being the magnitude of the terms it
 sums (the floating-point error of these products, including the rounding of the relaxation lines,

@@ -1,10 +1,11 @@
 """Compiled (numba) kernels of the runtime shield's per-step hot path.
 
 One env step of the shield asks two small questions about one joint state: is the measurement
-certified (:meth:`shield.online.OnlineChecker.check_one`), and does a learner's proposal keep
-every pair clear (:meth:`shield.wrapper.ShieldWrapper._shield`)? In numpy each is a dozen calls on
-arrays of a few hundred numbers, so the per-call overhead (about 1 µs each) is most of the cost.
-These kernels do the same arithmetic in one compiled loop that stops at the first answer.
+certified (:meth:`shield.runtime.online.OnlineChecker.check_one`), and does a learner's proposal
+keep every pair clear (:meth:`shield.runtime.wrapper.ShieldWrapper._shield`)? In numpy each is a
+dozen calls on arrays of a few hundred numbers, so the per-call overhead (about 1 µs each) is most
+of the cost. These kernels do the same arithmetic in one compiled loop that stops at the first
+answer.
 
 They are the same separating-axis test as the batched numpy path (which the tests compare them
 against): facet ``k`` of pair ``p`` separates the box around ``center`` when

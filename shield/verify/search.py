@@ -7,7 +7,7 @@ for the new direction (``Highs.setSolution``), after a local search over the lin
 the policies (:meth:`DirectionSolver.polish`); the first MILPs of a step start from a sampled
 member of the set (:meth:`DirectionSolver.seed`). This only makes the search faster: the
 reported offset is still HiGHS's dual bound (a weak-duality LP bound for a model without
-binaries), minus :func:`shield.bounds.offset_margin`, applied by the caller.
+binaries), minus :func:`shield.certificate.offset_margin`, applied by the caller.
 
 **Implied directions.** The support function ``h(c) = min c . Δ`` of a set is concave and
 positively homogeneous: ``h(α a + β b) >= α h(a) + β h(b)`` for ``α, β >= 0``. So once the two
@@ -44,11 +44,13 @@ from numpy.typing import NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
-from shield.bounds import offset_margin
-from shield.milp import LayerBounds, PairModel, Region, new_highs
+from shield.certificate import offset_margin
+from shield.highs import new_highs
 from shield.network import ReLUNetwork
-from shield.pieces import POLISH_MOVES, PieceSearch
-from shield.rbpua import closed_loop_step, reaches_target, sample_states
+from shield.verify.milp import LayerBounds, PairModel
+from shield.verify.pieces import POLISH_MOVES, PieceSearch
+from shield.verify.rbpua import closed_loop_step, reaches_target, sample_states
+from shield.verify.uncertainty import Region
 
 __all__ = ["DirectionOutcome", "DirectionSolver", "solve_directions"]
 
@@ -85,7 +87,7 @@ SEED_SAMPLES = 20_000
 class DirectionSolver:
     """One MILP model of a step, solved direction after direction with a pool of incumbents.
 
-    :param model: the (not relaxed) :class:`~shield.milp.PairModel`.
+    :param model: the (not relaxed) :class:`~shield.verify.milp.PairModel`.
     :param options: HiGHS options (gaps, time limit).
     """
 
@@ -133,8 +135,8 @@ class DirectionSolver:
         point (its linear piece's best point for ``c``): a start for MILPs that would otherwise
         begin with an empty pool. Returns its value (``inf``: no member among the samples).
 
-        States come from :func:`shield.rbpua.sample_states` (seeded: the verifier stays a pure
-        function), measured with uniform noise and stepped by the real policies.
+        States come from :func:`shield.verify.rbpua.sample_states` (seeded: the verifier stays a
+        pure function), measured with uniform noise and stepped by the real policies.
         """
         model, system, i, j = self.model, self.model.system, self.model.i, self.model.j
         rng = np.random.default_rng(seed)
@@ -224,14 +226,12 @@ class _Spec:
     bounds: dict[int, LayerBounds]
     region: Region | None
     next_state_in_domain: bool
-    released_noise_bug: bool
     options: dict[str, Any]
 
     def solver(self) -> DirectionSolver:
         model = PairModel(
             self.system, self.networks, self.i, self.j, self.target, self.bounds,
             next_state_in_domain=self.next_state_in_domain, region=self.region,
-            _released_noise_bug=self.released_noise_bug,
         )  # fmt: skip
         return DirectionSolver(model, self.options)
 
@@ -331,7 +331,6 @@ def solve_directions(
     workers: int = 1,
     progress: Callable[[int], Any] | None = None,
     implied_tol: float | None = IMPLIED_TOL,
-    _released_noise_bug: bool = False,
 ) -> tuple[dict[int, DirectionOutcome], int]:
     """Solve the MILP of every direction (rows of ``D``) of one step.
 
@@ -343,7 +342,7 @@ def solve_directions(
     """
     spec = _Spec(
         system, list(networks), i, j, target, bounds, region, next_state_in_domain,
-        _released_noise_bug, dict(options),
+        dict(options),
     )  # fmt: skip
     if mp.current_process().daemon:
         workers = 1

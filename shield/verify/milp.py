@@ -4,18 +4,13 @@
 
 * the true joint state ``s`` of all N agents in the domain X (agents other than ``i, j`` are free
   in X: every policy sees the whole joint state);
-* the measurement ``y`` with ``|y - s| <= r`` componentwise (symmetric) and ``y`` in X; one ``y``
-  feeds both policies (``measurement="shared"``) or each policy gets its own (``"independent"``).
-  The environment measures ``v = clip(s + e, X)``, which lies in ``[s - eps, s + eps] ∩ X``, and
-  hands the policies ``float32(v)``, up to ``2^-24 |v|`` away. The radius is therefore widened by
-  the rounding slack, ``r = eps + 2^-23 max(|x_low|, |x_high|) + 2^-126`` (:func:`noise_radius`,
-  also for components with ``eps = 0``); ``y`` stays in X because rounding to nearest is monotone
-  and the bounds of X are float32 numbers (where one is not, that side is widened by the slack
-  too, :func:`measurement_domain`). So the encoding over-approximates what a policy sees;
-* optionally a :class:`Region`: a box of true states and rows bounding ``p_j - p_i``.
-  :func:`full_region` is X with the relative box of the states that can reach the target at all
-  (target's bounding box grown by the largest one-step relative displacement), a valid
-  constraint that removes no feasible state;
+* the measurement ``y`` with ``y - s`` in the noise box of :func:`shield.verify.uncertainty.
+  noise_bounds` (symmetric, widened for the float32 rounding of observations) and ``y`` in the
+  measurement domain; one ``y`` feeds both policies (``measurement="shared"``) or each policy
+  gets its own (``"independent"``). So the encoding over-approximates what a policy sees;
+* optionally a :class:`~shield.verify.uncertainty.Region`: a box of true states and rows bounding
+  ``p_j - p_i`` (:func:`~shield.verify.uncertainty.full_region`: a valid constraint that removes
+  no feasible state);
 * each policy ``z_l = W_l h_{l-1} + b_l``, ``h_l = relu(z_l)`` with the big-M encoding from
   per-neuron pre-activation bounds (stable neurons get no binary);
 * the control clipped exactly to U: ``clip(v, lo, hi) = lo + relu(v - lo) - relu(v - hi)``;
@@ -24,15 +19,12 @@
 * the target ``H (p'_j - p'_i) <= d`` (the collision set, or the previous step's RBPOA).
 
 The model is assembled from numpy blocks into one row-wise sparse matrix and passed to HiGHS once
-(``Highs.passModel``); the directions only change the cost vector (``changeColsCost``).
-:func:`tighten_bounds` is the optimisation-based bound tightening (OBBT) over the LP relaxation
-of this very model, target included; each tightened bound is a rigorous weak-duality bound
-(:func:`shield.bounds.safe_lp_lower_bound`) widened by ``1e-6 (1 + |b|)``.
+(``Highs.passModel``); the directions only change the cost vector (``changeColsCost``). The
+neuron bounds come from :mod:`shield.verify.pair_bounds`.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -40,171 +32,17 @@ import highspy
 import numpy as np
 from numpy.typing import NDArray
 
-from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
-from shield.bounds import (
-    BOUND_ABS_TOL,
-    BOUND_REL_TOL,
-    affine_bounds,
-    interval_bounds,
-    safe_lp_lower_bound,
-    widen,
-)
-from shield.highs import new_highs
 from shield.network import ReLUNetwork
+from shield.verify.bounds import affine_bounds, safe_lp_lower_bound
+from shield.verify.uncertainty import Region, measurement_box, noise_bounds
 
-__all__ = [
-    "FLOAT32_REL_SLACK",
-    "LayerBounds",
-    "PairModel",
-    "Region",
-    "check_pair_networks",
-    "full_region",
-    "interval_pair_bounds",
-    "measurement_box",
-    "measurement_domain",
-    "new_highs",
-    "noise_radius",
-    "tighten_bounds",
-]
+__all__ = ["LayerBounds", "PairModel"]
 
 INF = highspy.kHighsInf
 _TINY = 1e-9
 LayerBounds = list[tuple[NDArray[np.float64], NDArray[np.float64]]]
 """Pre-activation bounds ``[(l_0, u_0), ..., (l_L, u_L)]`` of one network (last = raw output)."""
-
-
-FLOAT32_REL_SLACK = 2.0**-23
-"""Relative widening of the noise box for the float32 rounding of observations (twice 2^-24)."""
-_FLOAT32_ABS_SLACK = 2.0**-126
-"""Absolute widening: covers the rounding of values in float32's subnormal range."""
-
-
-def _float32_exact(x: NDArray[np.float64]) -> NDArray[np.bool_]:
-    return np.asarray(x, np.float64).astype(np.float32).astype(np.float64) == x
-
-
-def noise_radius(system: MultiAgentSystem) -> NDArray[np.float64]:
-    """Per joint-state component, the modelled bound on ``|y - s|`` (the policy's input ``y``).
-
-    The environment's policies see ``float32(clip(s + e, X))``: the float64 measurement rounded to
-    float32, which lies up to ``2^-24 |v|`` from ``v = clip(s + e, X)``. Since ``|v| <=
-    max(|x_low|, |x_high|)``, the radius is ``eps + 2^-23 max(|x_low|, |x_high|) + 2^-126``
-    (twice the rounding error, plus float32's subnormal spacing), also where ``eps = 0``.
-    """
-    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
-    return (
-        system.eps.reshape(-1)
-        + FLOAT32_REL_SLACK * np.maximum(np.abs(lo), np.abs(hi))
-        + _FLOAT32_ABS_SLACK
-    )
-
-
-def measurement_domain(system: MultiAgentSystem) -> tuple[NDArray, NDArray]:
-    """The box the policy input ``y`` lies in: X, widened where a bound is not float32-exact.
-
-    Rounding to nearest is monotone, so ``float32(v)`` of ``v`` in ``[a, b]`` lies in
-    ``[float32(a), float32(b)]``; that is ``[a, b]`` itself when ``a`` and ``b`` are float32
-    numbers (as in every scenario), and within the rounding slack of it otherwise.
-    """
-    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
-    slack = noise_radius(system) - system.eps.reshape(-1)
-    return (
-        np.where(_float32_exact(lo), lo, lo - slack),
-        np.where(_float32_exact(hi), hi, hi + slack),
-    )
-
-
-def measurement_box(
-    system: MultiAgentSystem, region: Region | None = None
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The box of policy inputs ``y`` for true states in ``region`` (default: all of X):
-    ``[s_low - r, s_high + r]`` (``r`` = :func:`noise_radius`) within :func:`measurement_domain`."""
-    lo, hi = measurement_domain(system)
-    if region is None:
-        return lo, hi
-    r = noise_radius(system)
-    return np.maximum(lo, region.s_low - r), np.minimum(hi, region.s_high + r)
-
-
-@dataclass(frozen=True, eq=False)
-class Region:
-    """A cell of the search: a box of true joint states and a box of relative positions.
-
-    The model restricted to a region keeps only the states with ``s`` in ``[s_low, s_high]`` and
-    ``p_j - p_i`` in ``[rel_low, rel_high]``; regions that cover X (with the relative box of every
-    state that can reach the target, :func:`full_region`) give minima whose smallest is the
-    minimum over X.
-
-    :param s_low: ``(N * 4,)`` lower corner of the true joint state.
-    :param s_high: ``(N * 4,)`` upper corner.
-    :param rel_low: ``(2,)`` lower corner of ``p_j - p_i`` at time t.
-    :param rel_high: ``(2,)`` upper corner.
-    """
-
-    s_low: NDArray[np.float64]
-    s_high: NDArray[np.float64]
-    rel_low: NDArray[np.float64]
-    rel_high: NDArray[np.float64]
-
-    def tightened(self, i: int, j: int, nx: int) -> Region | None:
-        """The same set with the position boxes of ``i``, ``j`` and the relative box made
-        consistent (``p_j in p_i + rel``); ``None`` if the region is empty."""
-        s_lo, s_hi = self.s_low.copy(), self.s_high.copy()
-        r_lo, r_hi = self.rel_low.copy(), self.rel_high.copy()
-        pi, pj = slice(i * nx, i * nx + 2), slice(j * nx, j * nx + 2)
-        for _ in range(2):
-            r_lo = np.maximum(r_lo, s_lo[pj] - s_hi[pi])
-            r_hi = np.minimum(r_hi, s_hi[pj] - s_lo[pi])
-            s_lo[pj] = np.maximum(s_lo[pj], s_lo[pi] + r_lo)
-            s_hi[pj] = np.minimum(s_hi[pj], s_hi[pi] + r_hi)
-            s_lo[pi] = np.maximum(s_lo[pi], s_lo[pj] - r_hi)
-            s_hi[pi] = np.minimum(s_hi[pi], s_hi[pj] - r_lo)
-        if np.any(s_lo > s_hi) or np.any(r_lo > r_hi):
-            return None
-        return Region(s_lo, s_hi, r_lo, r_hi)
-
-
-def full_region(
-    system: MultiAgentSystem,
-    i: int,
-    j: int,
-    target: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
-) -> Region | None:
-    """X, with the relative position bounded by the states that can reach the target at all.
-
-    One step moves ``p_a`` by ``(A_a - I) s_a + B_a u_a + c_a`` (position rows), whose interval
-    over ``s_a`` in X, ``u_a`` in U is ``[m_a, M_a]``; a next relative position in the target's
-    bounding box ``[t_lo, t_hi]`` then needs ``p_j - p_i`` in ``[t_lo - M_j + m_i, t_hi - m_j +
-    M_i]`` (a valid constraint: it removes no feasible state). ``None`` when that box misses X.
-    """
-    nx = system.state_dim
-    s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
-    rel_lo, rel_hi = np.full(2, -np.inf), np.full(2, np.inf)
-    if target is not None and len(np.asarray(target[1])):
-        H, d = np.asarray(target[0], float), np.asarray(target[1], float)
-        box = _polygon_bbox(H, d)
-        if box is not None:
-            disp = {}
-            for a in (i, j):
-                M = np.hstack([system.A[a][:2] - np.eye(nx)[:2], system.B[a][:2]])
-                lo = np.concatenate([system.x_low[a], system.u_low[a]])
-                hi = np.concatenate([system.x_high[a], system.u_high[a]])
-                disp[a] = affine_bounds(M, system.c[a][:2], lo, hi)
-            rel_lo = box[0] - disp[j][1] + disp[i][0]
-            rel_hi = box[1] - disp[j][0] + disp[i][1]
-            rel_lo, rel_hi = widen(rel_lo, rel_hi, 1e-9, 1e-9)
-    return Region(s_lo, s_hi, rel_lo, rel_hi).tightened(i, j, nx)
-
-
-def _polygon_bbox(H: NDArray, d: NDArray) -> tuple[NDArray, NDArray] | None:
-    """Bounding box of ``{p : H p <= d}`` from its vertices, widened by ``1e-9 (1 + |v|)`` for the
-    rounding of the vertex computation (``None`` if it is not a bounded polygon with interior)."""
-    try:
-        v = Polygon(H, d).vertices
-    except ValueError:
-        return None
-    return widen(v.min(axis=0), v.max(axis=0), 1e-9, 1e-9)
 
 
 class _Builder:
@@ -353,8 +191,6 @@ class PairModel:
     :param relax: drop integrality (the LP relaxation used by OBBT).
     :param region: restrict the true state to a cell (:class:`Region`, also bounding ``p_j - p_i``
         by rows); ``None``: all of X. ``bounds`` must be valid over the region.
-    :param _released_noise_bug: tests only: bound the noise to ``[0, eps]`` like the paper's
-        released code (unsound), to show that the falsification test can fail.
     """
 
     def __init__(
@@ -369,7 +205,6 @@ class PairModel:
         next_state_in_domain: bool = False,
         relax: bool = False,
         region: Region | None = None,
-        _released_noise_bug: bool = False,
     ) -> None:
         n = system.n_agents
         nx = system.state_dim
@@ -382,16 +217,15 @@ class PairModel:
             s_lo, s_hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
         else:
             s_lo, s_hi = region.s_low, region.s_high
-        r = noise_radius(system)
+        noise_lo, noise_hi = noise_bounds(system)
         y_lo, y_hi = measurement_box(system, region)
         self.s = b.cols(s_lo, s_hi)
         n_meas = 1 if system.measurement == "shared" else 2
         self.y: list[NDArray[np.int64]] = []
         eye = np.eye(n * nx)
-        noise_lo = np.zeros_like(r) if _released_noise_bug else -r
         for _ in range(n_meas):
             y = b.cols(y_lo, y_hi)
-            b.rows(noise_lo, r, (y, eye), (self.s, -eye))
+            b.rows(noise_lo, noise_hi, (y, eye), (self.s, -eye))
             self.y.append(y)
         if region is not None:  # rel_low <= p_j - p_i <= rel_high (infinite sides are no-ops)
             pij = np.concatenate([self.s[j * nx : j * nx + 2], self.s[i * nx : i * nx + 2]])
@@ -552,153 +386,3 @@ class PairModel:
         """The cost values on :meth:`objective_columns` for ``min direction . (p_j - p_i)``."""
         c = np.asarray(direction, dtype=np.float64)
         return np.concatenate([-c, c])
-
-
-def interval_pair_bounds(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    region: Region | None = None,
-) -> dict[int, LayerBounds]:
-    """Interval-arithmetic pre-activation bounds of the policies of ``i`` and ``j`` over the
-    policy inputs of ``region`` (:func:`measurement_box`; default: all of X)."""
-    check_pair_networks(system, networks, i, j)
-    lo, hi = measurement_box(system, region)
-    return {
-        a: interval_bounds(networks[a].weights, networks[a].biases, lo, hi) for a in (i, j)
-    }
-
-
-def check_pair_networks(
-    system: MultiAgentSystem, networks: Sequence[ReLUNetwork], i: int, j: int
-) -> None:
-    """Raise ``ValueError`` (naming the agent and file) if a policy of ``i``/``j`` does not take
-    the joint state or does not give a control."""
-    lo = system.x_low.reshape(-1)
-    for agent in (i, j):
-        if networks[agent].input_dim != lo.shape[0]:
-            raise ValueError(
-                f"networks[{agent}] ({networks[agent].source}): takes {networks[agent].input_dim}"
-                f" inputs, but the joint state of the system has {lo.shape[0]}"
-            )
-        if networks[agent].output_dim != system.control_dim:
-            raise ValueError(
-                f"networks[{agent}] ({networks[agent].source}): gives "
-                f"{networks[agent].output_dim} outputs, the control has {system.control_dim}"
-            )
-
-
-@dataclass
-class TighteningReport:
-    """What OBBT did: LPs solved, seconds, binaries before and after, whether it proved empty."""
-
-    lps: int = 0
-    seconds: float = 0.0
-    binaries_before: int = 0
-    binaries_after: int = 0
-    infeasible: bool = False
-
-
-def _propagate(net: ReLUNetwork, bounds: LayerBounds, start: int) -> LayerBounds:
-    """Re-run interval arithmetic from layer ``start`` on, intersecting with the known bounds."""
-    out = list(bounds)
-    for k in range(start, len(net.weights)):
-        plo, phi = out[k - 1]
-        lo, hi = affine_bounds(
-            net.weights[k], net.biases[k], np.maximum(plo, 0.0), np.maximum(phi, 0.0)
-        )
-        out[k] = (np.maximum(lo, out[k][0]), np.minimum(hi, out[k][1]))
-    return out
-
-
-def tighten_bounds(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    target: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
-    bounds: dict[int, LayerBounds] | None = None,
-    *,
-    next_state_in_domain: bool = False,
-    region: Region | None = None,
-    rounds: int = 1,
-    _released_noise_bug: bool = False,
-) -> tuple[dict[int, LayerBounds], TighteningReport]:
-    """Optimisation-based bound tightening over the LP relaxation of the whole pair model.
-
-    Layer by layer (both policies at the same depth together, the raw outputs last), every
-    pre-activation is minimised and maximised over the LP relaxation of :class:`PairModel` built
-    with the current bounds (earlier layers already tightened, the target included). Each new
-    bound is the rigorous weak-duality bound of :func:`shield.bounds.safe_lp_lower_bound` evaluated
-    at HiGHS's duals (both sign conventions tried; any multiplier gives a valid bound), widened by
-    ``BOUND_ABS_TOL + BOUND_REL_TOL * |b|``, and only ever replaces a looser bound. Neurons that
-    are always inactive are skipped (they feed nothing forward). ``rounds > 1`` repeats the sweep:
-    the later layers' tighter bounds tighten the relaxation the earlier layers are bounded over.
-
-    :param region: restrict the model to a cell (:class:`Region`); ``bounds`` must hold there.
-    :param rounds: number of sweeps over the layers.
-    :return: the tightened bounds and a :class:`TighteningReport`. ``report.infeasible`` means the
-        LP relaxation is infeasible (the MILP will be too); the bounds are then left as they were.
-    """
-    t0 = time.perf_counter()
-    if bounds is None:
-        bounds = interval_pair_bounds(system, networks, i, j, region)
-    bounds = {a: list(v) for a, v in bounds.items()}
-    report = TighteningReport()
-    kwargs = dict(
-        next_state_in_domain=next_state_in_domain,
-        region=region,
-        _released_noise_bug=_released_noise_bug,
-    )
-    report.binaries_before = PairModel(system, networks, i, j, target, bounds, **kwargs).n_binaries
-    depth = max(len(networks[a].weights) for a in (i, j))
-    h = new_highs()
-    for k in [k for _ in range(max(1, int(rounds))) for k in range(depth)]:
-        model = PairModel(system, networks, i, j, target, bounds, relax=True, **kwargs)
-        model.attach(h)
-        cost = np.zeros(model.n_col)
-        for agent in (i, j):
-            net_cols = model.nets[agent]
-            if k >= len(networks[agent].weights):
-                continue
-            cols = net_cols.z[k] if k < len(net_cols.z) else net_cols.v
-            lo, hi = bounds[agent][k]
-            lo, hi = lo.copy(), hi.copy()
-            hidden = k < len(networks[agent].weights) - 1
-            for n_idx, col in enumerate(cols):
-                if hidden and hi[n_idx] <= 0.0:
-                    continue  # always inactive: its bounds matter to nothing
-                for sense in (1.0, -1.0):
-                    h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([sense]))
-                    h.run()
-                    report.lps += 1
-                    status = h.getModelStatus()
-                    if status == highspy.HighsModelStatus.kInfeasible:
-                        report.infeasible = True
-                        report.seconds = time.perf_counter() - t0
-                        report.binaries_after = report.binaries_before
-                        h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([0.0]))
-                        return bounds, report
-                    if status != highspy.HighsModelStatus.kOptimal:
-                        h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([0.0]))
-                        continue  # keep the old (valid) bound
-                    cost[:] = 0.0
-                    cost[col] = sense
-                    bound = model.lp_bound(cost, h.getSolution().row_dual)
-                    h.changeColsCost(1, np.array([col], dtype=np.int32), np.array([0.0]))
-                    if not np.isfinite(bound):
-                        continue
-                    if sense > 0:
-                        new = widen(bound, bound, BOUND_ABS_TOL, BOUND_REL_TOL)[0]
-                        lo[n_idx] = max(lo[n_idx], float(new))
-                    else:
-                        new = widen(-bound, -bound, BOUND_ABS_TOL, BOUND_REL_TOL)[1]
-                        hi[n_idx] = min(hi[n_idx], float(new))
-            hi = np.maximum(hi, lo)  # guard against crossing by tolerance
-            bounds[agent][k] = (lo, hi)
-            if k + 1 < len(networks[agent].weights):
-                bounds[agent] = _propagate(networks[agent], bounds[agent], k + 1)
-    report.binaries_after = PairModel(system, networks, i, j, target, bounds, **kwargs).n_binaries
-    report.seconds = time.perf_counter() - t0
-    return bounds, report

@@ -15,7 +15,7 @@ Two backends give the same answer:
     directions (tested against the box's support) and the box axes (tested against the RBPOA's
     extents, precomputed once per pair). The runtime shield's check of one state per step,
     :meth:`OnlineChecker.check_one`, runs the same test in one compiled loop
-    (:mod:`shield.kernels`).
+    (:mod:`shield.runtime.kernels`).
 ``highs``
     The LP itself, one reusable HiGHS model per pair and step (built once; only the column
     bounds change per query); infeasible means certified.
@@ -34,42 +34,19 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import POSITION, MultiAgentSystem
+from shield.certificate import Certificate, PairSets
 
-__all__ = [
-    "BoxTester",
-    "CheckResult",
-    "OnlineChecker",
-    "PairSets",
-    "BACKENDS",
-    "pair_sets_from_certificate",
-]
+__all__ = ["BACKENDS", "BoxTester", "CheckResult", "OnlineChecker", "PairSets"]
 
 BACKENDS = ("exact", "highs")
 _AXES = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 DEFAULT_TOL = 1e-7
-
-
-@dataclass(frozen=True)
-class PairSets:
-    """The RBPOAs of one pair, one per step: ``directions[k] . Delta >= offsets[k]``.
-
-    :param agents: ``(i, j)`` with ``Delta = p_j - p_i``.
-    :param directions: per step, ``(K, 2)``.
-    :param offsets: per step, ``(K,)``; ``-inf`` means no constraint in that direction.
-    :param empty: per step, whether the backprojection set is empty (nothing can collide).
-    """
-
-    agents: tuple[int, int]
-    directions: tuple[NDArray[np.float64], ...]
-    offsets: tuple[NDArray[np.float64], ...]
-    empty: tuple[bool, ...]
 
 
 @dataclass(frozen=True)
@@ -101,9 +78,15 @@ class OnlineChecker:
     """Certify uncertain joint states against a set of per-pair RBPOAs.
 
     :param system: the system the RBPOAs were computed for (noise radii, domain, agent count).
-    :param pair_sets: one :class:`PairSets` per verified pair (any subset of the pairs).
+    :param pair_sets: one :class:`~shield.certificate.PairSets` per verified pair (any subset of
+        the pairs).
     :param tol: conservative margin: a set closer than ``tol`` to an RBPOA is not certified.
     """
+
+    @classmethod
+    def from_certificate(cls, certificate: Certificate, tol: float = DEFAULT_TOL) -> OnlineChecker:
+        """The check over every pair of ``certificate`` (:meth:`Certificate.pair_sets`)."""
+        return cls(certificate.system, certificate.pair_sets(), tol=tol)
 
     def __init__(
         self,
@@ -175,7 +158,9 @@ class OnlineChecker:
         self._open_hi = np.ascontiguousarray(np.where(strict, hi, np.nextafter(hi, np.inf)))
         self._pi64 = self._pi.astype(np.int64)  # the kernels' index type
         self._pj64 = self._pj.astype(np.int64)
-        from shield.kernels import check_state  # numba: imported (and compiled) when first used
+        from shield.runtime.kernels import (
+            check_state,  # numba: imported (and compiled) when first used
+        )
 
         self._check_state = check_state
         self._highs: dict[tuple[int, int], object] = {}
@@ -223,7 +208,7 @@ class OnlineChecker:
     ) -> tuple[NDArray[np.bool_], bool]:
         """The exact check of one measured joint state ``x`` of shape ``(N, 4)``, without the
         conversions and bookkeeping of :meth:`check` (the runtime shield's hot path: one
-        compiled loop, :func:`shield.kernels.check_state`).
+        compiled loop, :func:`shield.runtime.kernels.check_state`).
 
         :param x: C-contiguous float64.
         :return: ``(certified (P,), outside_domain)``.
@@ -384,13 +369,13 @@ class BoxTester:
         self.dirs, self.threshold, self.steps = dirs, threshold, steps
         self.n_pairs = dirs.shape[0]
         self.n_facets = dirs.shape[2] // steps
-        from shield.kernels import pairs_separated
+        from shield.runtime.kernels import pairs_separated
 
         self._pairs_separated = pairs_separated
 
     def __call__(self, center: NDArray[np.float64]) -> NDArray[np.bool_]:
         """``(B, P)`` hits for centres ``(B, P, 2)``, or ``(P,)`` for one ``(P, 2)`` (compiled:
-        :func:`shield.kernels.pairs_separated`)."""
+        :func:`shield.runtime.kernels.pairs_separated`)."""
         if center.ndim == 2:
             separated = np.empty(self.n_pairs, dtype=bool)
             self._separated(center, separated)
@@ -410,36 +395,6 @@ class BoxTester:
         return self._pairs_separated(
             center, self.dirs, self.threshold, self.steps, self.n_facets, out
         )
-
-
-def _pair_difference(pi: NDArray, pj: NDArray, n_agents: int) -> NDArray[np.float64]:
-    """The ``(P, N)`` matrix with ``+1`` at ``(p, j)`` and ``-1`` at ``(p, i)``: ``D @ pos`` is
-    ``pos[j] - pos[i]`` for every pair in one product, bit for bit for finite positions (each
-    sum has one rounding, ``pos[j] + (-pos[i])``; the other terms are exact zeros)."""
-    diff = np.zeros((len(pi), n_agents))
-    rows = np.arange(len(pi))
-    diff[rows, pj] = 1.0
-    diff[rows, pi] = -1.0
-    return diff
-
-
-def pair_sets_from_certificate(certificate: Any) -> list[PairSets]:
-    """The per-pair RBPOAs of a :class:`shield.certificate.Certificate` (``null`` = ``-inf``)."""
-    out = []
-    for entry in certificate.entries:
-        steps = entry.raw["steps"]
-        out.append(
-            PairSets(
-                agents=entry.agents,
-                directions=tuple(np.asarray(st["directions"], dtype=np.float64) for st in steps),
-                offsets=tuple(
-                    np.array([-np.inf if o is None else o for o in st["offsets"]], dtype=float)
-                    for st in steps
-                ),
-                empty=tuple(bool(st["empty"]) for st in steps),
-            )
-        )
-    return out
 
 
 def _domain_test(system: MultiAgentSystem) -> tuple[NDArray, NDArray, NDArray[np.bool_]]:

@@ -1,0 +1,144 @@
+"""The options of a verification run, and the solver settings every MILP uses.
+
+:class:`VerifyOptions` holds everything a pair's result depends on besides the system, the
+policies and the directions: it is written into the certificate's ``options`` and into every
+cache key, so two runs agree on a pair only if they agree on all of it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rebar_env.system import MultiAgentSystem
+from shield.certificate import CELL_MARGIN_RULE, Certificate, PairEntry, build_certificate
+from shield.errors import InputError
+from shield.network import ReLUNetwork
+from shield.verify.inputs import check_time_limit, check_whole
+
+__all__ = [
+    "CELLS_DEFAULT_SECONDS",
+    "HIGHS_MIP_OPTIONS",
+    "METHODS",
+    "MIP_ABS_GAP",
+    "MIP_REL_GAP",
+    "VerifyOptions",
+]
+
+MIP_REL_GAP = 1e-6
+MIP_ABS_GAP = 1e-7
+HIGHS_MIP_OPTIONS: dict[str, Any] = {
+    "mip_heuristic_run_rins": False,
+    "mip_heuristic_run_rens": False,
+    "mip_allow_cut_separation_at_nodes": False,
+    "mip_pool_soft_limit": 3,
+    "mip_allow_restart": False,
+}
+"""HiGHS options of every direction's MILP, chosen by measurement (``benchmarks/bench_verify.py``
+and, side by side in one run, ``benchmarks/bench_highs_options.py``).
+
+The RINS and RENS heuristics solve sub-MIPs at the root; on the reference pairs they take about
+half of the time and find nothing the shared pool of incumbents (``Highs.setSolution``) does not
+already give: without them the single-integrator pair takes 36 s instead of 68 s in one process,
+the double-integrator pair 27-31 s instead of 62 s, with the same offsets. Cut separation below
+the root costs more than the nodes it saves on the single-integrator pair (27 s instead of 37 s
+without it; the double-integrator pair is unchanged). At the root, HiGHS's separators (mostly
+the path-aggregation c-MIR cuts) took about 40% of the double-integrator time without moving the
+root bound; a cut pool of at most 3 cuts and no restarts (a restart repeats the root) cut the
+reference pairs on 2 workers from 19.1 s to 16.5 s and from 13.4 s to 8.4 s (medians of two
+interleaved repeats). None of this changes what is proved: heuristics only look for feasible
+points and cuts only tighten relaxations, so the offset is still HiGHS's dual bound. Measured and
+kept at their defaults: the feasibility-jump and root reduced-cost heuristics, the heuristic
+effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1 and 16 are slower; 2, 4
+and 12 within noise), symmetry detection, presolve, the LP age limit and the dual simplex edge
+weights.
+"""
+METHODS = ("milp", "cells")
+"""``"milp"``: exact MILPs (offsets are MIP dual bounds); ``"cells"``: the cell bound."""
+CELLS_DEFAULT_SECONDS = 60.0
+"""Seconds per step of ``method="cells"`` when no ``time_limit`` is given."""
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """The options of a pair verification (everything but the system, policies and directions).
+
+    They are written into the certificate's ``options`` and into every cache key: two runs agree
+    on a pair only if they agree on all of them.
+
+    :param steps: backward steps ``tau >= 1`` per pair.
+    :param next_state_in_domain: also require the next states to lie in X (released code's model).
+    :param time_limit: seconds per MILP (``None``: no limit); a stopped MILP keeps a sound bound.
+        Note that a time-limited result depends on the machine's speed and load.
+    :param mip_rel_gap: HiGHS relative MIP gap.
+    :param mip_abs_gap: HiGHS absolute MIP gap.
+    :param obbt: tighten the neuron bounds by LPs before the MILPs.
+    :param method: ``"milp"`` (exact) or ``"cells"`` (:mod:`shield.verify.cells`; ``time_limit`` is
+        then the seconds per step).
+    """
+
+    steps: int = 1
+    next_state_in_domain: bool = False
+    time_limit: float | None = None
+    mip_rel_gap: float = MIP_REL_GAP
+    mip_abs_gap: float = MIP_ABS_GAP
+    obbt: bool = True
+    method: str = "milp"
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InputError("method", f"expected one of {METHODS}, got {self.method!r}")
+        object.__setattr__(self, "steps", check_whole("steps", self.steps))
+        object.__setattr__(self, "time_limit", check_time_limit(self.time_limit))
+        for name in ("mip_rel_gap", "mip_abs_gap"):
+            value = getattr(self, name)
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                v = math.nan
+            if not math.isfinite(v) or v < 0:
+                raise InputError(name, f"must be finite and >= 0, got {value!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "next_state_in_domain", bool(self.next_state_in_domain))
+        object.__setattr__(self, "obbt", bool(self.obbt))
+
+    def verify_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`shield.verify.rebar.verify_pair` these options stand
+        for."""
+        return {
+            "steps": self.steps,
+            "next_state_in_domain": self.next_state_in_domain,
+            "time_limit": self.time_limit,
+            "mip_rel_gap": self.mip_rel_gap,
+            "mip_abs_gap": self.mip_abs_gap,
+            "obbt": self.obbt,
+            "method": self.method,
+        }
+
+    def extra_options(self) -> dict[str, Any]:
+        """The options :func:`shield.certificate.build_certificate` records beyond its own."""
+        if self.method == "cells":  # the MILP's options play no part
+            return {"method": "cells", "margin": CELL_MARGIN_RULE}
+        return {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
+                "obbt": self.obbt, "method": self.method}  # fmt: skip
+
+    def certificate(
+        self,
+        system: MultiAgentSystem,
+        networks: Sequence[ReLUNetwork],
+        policy_paths: Sequence[str | os.PathLike | None],
+        directions: NDArray[np.float64],
+        pairs: Sequence[PairEntry],
+    ) -> Certificate:
+        """:func:`shield.certificate.build_certificate` with these options."""
+        return build_certificate(
+            system, networks, policy_paths, directions, pairs, steps=self.steps,
+            next_state_in_domain=self.next_state_in_domain, time_limit=self.time_limit,
+            extra_options=self.extra_options(),
+        )  # fmt: skip

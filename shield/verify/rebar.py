@@ -1,0 +1,389 @@
+"""ReBAR: relative backprojection set over-approximations (RBPOAs) of agent pairs, by MILP.
+
+For agents ``i < j`` and unit directions ``c_k``, the one-step RBPOA is
+
+    { Δ : c_k . Δ >= offset_k for all k },   offset_k = min c_k . (p_j - p_i)
+
+over every true joint state in X whose closed-loop next relative position lies in the collision
+set (see :mod:`shield.verify.milp` for the model). The ``tau``-step RBPOAs use the previous step's
+RBPOA as the target in place of the collision set (the paper's recursion; step 0's target is the
+collision set). A pair is *verified safe* (the paper's Lemma 1) when its one-step RBPOA lies inside
+the collision set.
+
+Soundness. Each offset is HiGHS's MIP *dual bound* (never the incumbent), or the bound that two
+neighbouring directions' offsets imply (status ``"implied"``, :mod:`shield.verify.search`), lowered
+by :func:`shield.certificate.offset_margin`. A solve stopped by the time limit keeps its dual bound
+at that moment (sound, looser; status ``"time_limit"``); a dual bound of ``-inf`` is stored as
+``None`` (no constraint in that direction: the set is unbounded and the pair is not verified). An
+infeasible MILP means the backprojection set is empty (``empty=True``; the offsets then carry no
+information: ``None``). Any other HiGHS status raises :class:`VerificationError`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rebar_env.geometry import Polygon
+from rebar_env.system import MultiAgentSystem
+from shield.certificate import (
+    STATUS_CELL_BOUND,
+    STATUS_INFEASIBLE,
+    STATUS_OPTIMAL,
+    PairEntry,
+    StepEntry,
+    StepProfile,
+    offset_margin,
+    polygon_from_offsets,
+    step_verified_safe,
+)
+from shield.errors import InputError, VerificationError
+from shield.network import ReLUNetwork
+from shield.verify.cells import cell_offsets
+from shield.verify.inputs import (
+    check_directions,
+    check_networks,
+    check_time_limit,
+    check_whole,
+)
+from shield.verify.milp import PairModel
+from shield.verify.options import (
+    CELLS_DEFAULT_SECONDS,
+    HIGHS_MIP_OPTIONS,
+    METHODS,
+    MIP_ABS_GAP,
+    MIP_REL_GAP,
+)
+from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
+from shield.verify.search import solve_directions
+from shield.verify.uncertainty import full_region
+
+__all__ = ["PairResult", "StepResult", "VerificationError", "verify_pair", "verify_system"]
+
+@dataclass
+class StepResult:
+    """The RBPOA of one step as the verifier found it (step 0 = one-step backprojection of the
+    collision set): the certificate's :class:`~shield.certificate.StepEntry` (:meth:`entry`) plus
+    what is not written to certificates (the witnesses).
+
+    :param directions: ``(K, 2)`` directions ``c_k``.
+    :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
+    :param empty: the backprojection set is empty (every MILP infeasible).
+    :param status: per direction, one of :data:`shield.certificate.STATUSES`: ``"optimal"``,
+        ``"time_limit"``, ``"infeasible"``, ``"implied"`` (no MILP: the bound implied by the
+        offsets of the two neighbouring directions, within :data:`shield.verify.search.
+        IMPLIED_TOL` of a feasible point) or ``"cell_bound"`` (``method="cells"``: a sound
+        relaxation bound, not a MILP optimum).
+    :param verified_safe: the RBPOA lies inside the collision set.
+    :param profile: sizes, timings and node counts (:class:`~shield.certificate.StepProfile`).
+    :param witnesses: per direction, the best state found ``(s, [y, ...])``: a true joint state
+        ``s`` (shape ``(N, 4)``) and its measurement(s) that reach the target, i.e. a worst case
+        for that facet (``y = clip(s + e, X)`` with ``e = y - s``); ``None`` if none was found.
+        Not written to certificates.
+    """
+
+    directions: NDArray[np.float64]
+    offsets: list[float | None]
+    empty: bool
+    status: list[str]
+    verified_safe: bool
+    profile: StepProfile = field(default_factory=StepProfile)
+    witnesses: list[tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None] = field(
+        default_factory=list
+    )
+
+    @property
+    def polygon(self) -> Polygon | None:
+        """The RBPOA as a :class:`Polygon` (``None`` if empty, unbounded or degenerate)."""
+        if self.empty:
+            return None
+        return polygon_from_offsets(self.directions, self.offsets)
+
+    def entry(self) -> StepEntry:
+        """The certificate's step entry."""
+        return StepEntry(self.directions, tuple(self.offsets), self.empty, tuple(self.status),
+                         self.verified_safe, self.profile)  # fmt: skip
+
+
+@dataclass
+class PairResult:
+    """All steps of one pair; :meth:`entry` is one entry of a certificate's ``pairs``.
+
+    :param agents: ``(i, j)`` with ``i < j``.
+    :param steps: one :class:`StepResult` per step.
+    :param seconds: total wall time of the pair.
+    :param verified_safe: the one-step RBPOA lies inside the collision set (Lemma 1 of the paper:
+        the pair then never collides from a non-colliding start).
+    """
+
+    agents: tuple[int, int]
+    steps: list[StepResult]
+    seconds: float
+    verified_safe: bool
+
+    def entry(self) -> PairEntry:
+        """The certificate's pair entry."""
+        return PairEntry(self.agents, tuple(s.entry() for s in self.steps), self.seconds,
+                         self.verified_safe)  # fmt: skip
+
+
+def _empty_step(D: NDArray[np.float64], **profile: Any) -> StepResult:
+    """The result of a step whose backprojection set is empty (every direction infeasible)."""
+    K = len(D)
+    return StepResult(D.copy(), [None] * K, True, [STATUS_INFEASIBLE] * K, True,
+                      StepProfile(**profile))  # fmt: skip
+
+
+def _solve_step(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    *,
+    next_state_in_domain: bool,
+    time_limit: float | None,
+    mip_rel_gap: float,
+    mip_abs_gap: float,
+    obbt: bool,
+    obbt_rounds: int,
+    relative_box: bool,
+    workers: int,
+    progress: Callable[[int], Any] | None,
+) -> StepResult:
+    options: dict[str, Any] = {
+        **HIGHS_MIP_OPTIONS, "mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap,
+    }  # fmt: skip
+    if time_limit is not None:
+        options["time_limit"] = float(time_limit)
+    t0 = time.perf_counter()
+    region = full_region(system, i, j, target) if relative_box else None
+    if relative_box and region is None:
+        # no state of X can reach the target (the relative box misses X): empty
+        if progress is not None:
+            progress(len(D))
+        return _empty_step(D)
+    bounds = interval_pair_bounds(system, networks, i, j, region)
+    kw = dict(next_state_in_domain=next_state_in_domain)
+    n_interval = PairModel(system, networks, i, j, target, bounds, region=region, **kw).n_binaries
+    obbt_lps = 0
+    if obbt:
+        bounds, report = tighten_bounds(
+            system, networks, i, j, target, bounds, region=region, rounds=obbt_rounds, **kw
+        )
+        obbt_lps = report.lps
+    t1 = time.perf_counter()
+    outcomes, n_bin = solve_directions(
+        system, networks, i, j, target, bounds, D, options,
+        next_state_in_domain=next_state_in_domain, region=region, workers=workers,
+        progress=progress,
+    )  # fmt: skip
+    t2 = time.perf_counter()
+    errors = [(k, o) for k, o in outcomes.items() if o.status.startswith("error:")]
+    if errors:
+        k, o = errors[0]
+        raise VerificationError(
+            f"pair ({i}, {j}), direction {k} {D[k].tolist()}: HiGHS ended with "
+            f"{o.status[6:]!r}; no sound offset"
+        )
+    infeasible = [k for k, o in outcomes.items() if o.status == STATUS_INFEASIBLE]
+    if infeasible and len(infeasible) < len(outcomes):
+        raise VerificationError(
+            f"pair ({i}, {j}): direction {infeasible[0]} infeasible while others were feasible "
+            "(the feasible set does not depend on the direction)"
+        )
+    empty = bool(infeasible)
+    offsets: list[float | None] = []
+    status: list[str] = []
+    seconds: list[float] = []
+    nodes: list[int] = []
+    witnesses: list = []
+    for k in range(len(D)):
+        o = outcomes.get(k)
+        if empty or o is None:
+            offsets.append(None)
+            status.append(STATUS_INFEASIBLE)
+            seconds.append(0.0 if o is None else o.seconds)
+            nodes.append(0 if o is None else o.nodes)
+            witnesses.append(None)
+            if o is None and progress is not None:
+                progress(1)
+            continue
+        bound = o.dual_bound
+        if o.status == STATUS_OPTIMAL and not np.isfinite(bound):
+            raise VerificationError(
+                f"pair ({i}, {j}), direction {k}: optimal but the dual bound is {bound}"
+            )
+        offsets.append(bound - offset_margin(bound) if np.isfinite(bound) else None)
+        status.append(o.status)
+        seconds.append(o.seconds)
+        nodes.append(o.nodes)
+        witnesses.append(o.witness)
+    profile = StepProfile(
+        binaries=n_bin, binaries_interval=n_interval, obbt_lps=obbt_lps, seconds_build=0.0,
+        seconds_obbt=t1 - t0, seconds_milp=tuple(seconds), nodes=tuple(nodes),
+        seconds_wall_milp=t2 - t1,
+    )  # fmt: skip
+    return StepResult(
+        directions=D.copy(),
+        offsets=offsets,
+        empty=empty,
+        status=status,
+        verified_safe=step_verified_safe(system.collision, D, offsets, empty),
+        profile=profile,
+        witnesses=witnesses,
+    )
+
+
+def _solve_step_cells(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    *,
+    seconds: float,
+    progress: Callable[[int], Any] | None,
+) -> StepResult:
+    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds, progress=progress)
+    K = len(D)
+    timing = dict(seconds_milp=(res.seconds / K,) * K, seconds_wall_milp=res.seconds)
+    if res.empty:
+        return _empty_step(D, nodes=(0,) * K, **timing)
+    offsets: list[float | None] = [float(b - offset_margin(b)) for b in res.offsets]
+    members = tuple(float(v) if np.isfinite(v) else None for v in res.members_min)
+    return StepResult(
+        directions=D.copy(), offsets=offsets, empty=False, status=[STATUS_CELL_BOUND] * K,
+        verified_safe=step_verified_safe(system.collision, D, offsets, False),
+        profile=StepProfile(nodes=(res.pairs,) * K, members_min=members, **timing),
+        witnesses=[None] * K,
+    )  # fmt: skip
+
+
+def verify_pair(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    directions: ArrayLike,
+    steps: int = 1,
+    next_state_in_domain: bool = False,
+    time_limit: float | None = None,
+    progress: Callable[[int], Any] | None = None,
+    *,
+    mip_rel_gap: float = MIP_REL_GAP,
+    mip_abs_gap: float = MIP_ABS_GAP,
+    obbt: bool = True,
+    obbt_rounds: int = 1,
+    relative_box: bool = True,
+    workers: int = 1,
+    method: str = "milp",
+) -> PairResult:
+    """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
+
+    :param system: the system description.
+    :param networks: one policy per agent, in agent order (every policy sees the joint state).
+    :param i: first agent.
+    :param j: second agent (``i < j``); the relative position is ``p_j - p_i``.
+    :param directions: ``(K, 2)`` directions (need not be unit length; offsets are in their units).
+    :param steps: number of backward steps ``tau >= 1``.
+    :param next_state_in_domain: also require the next states of ``i, j`` to lie in X (the paper's
+        released code did; off by default, which is the more conservative choice).
+    :param time_limit: seconds per MILP (``None``: no limit). A stopped solve keeps a sound bound.
+    :param progress: called with ``1`` after every MILP (e.g. ``tqdm.update``).
+    :param mip_rel_gap: HiGHS relative gap (the offset is the dual bound whatever the gap).
+    :param mip_abs_gap: HiGHS absolute gap.
+    :param obbt: tighten the neuron bounds by LPs before the MILPs.
+    :param obbt_rounds: sweeps of the bound tightening over the layers.
+    :param relative_box: add the valid bound on ``p_j - p_i`` of the states that can reach the
+        target at all (:func:`shield.verify.uncertainty.full_region`) to the model and its bounds.
+    :param workers: processes for the MILPs of one step (:func:`shield.verify.search.
+        solve_directions`); ``1`` solves them here. Offsets are dual bounds either way.
+    :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds) or ``"cells"``
+        (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
+        sound but looser, for policies that mostly look at their own agent, such as the
+        vector-field ones; ``time_limit`` is then the seconds per step, default
+        ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused).
+    :raises InputError: a bad input (naming the field).
+    :raises VerificationError: HiGHS ended a MILP without a sound answer.
+    """
+    check_networks(system, networks)
+    if not (0 <= i < j < system.n_agents):
+        raise InputError("agents", f"need 0 <= i < j < {system.n_agents}, got ({i}, {j})")
+    D = check_directions(directions)
+    if method not in METHODS:
+        raise InputError("method", f"expected one of {METHODS}, got {method!r}")
+    steps = check_whole("steps", steps)
+    time_limit = check_time_limit(time_limit)
+    t0 = time.perf_counter()
+    target = (system.collision.H, system.collision.d)
+    results: list[StepResult] = []
+    for _ in range(steps):
+        if results and results[-1].empty:
+            # nothing reaches an empty set: the next backprojection set is empty too
+            results.append(_empty_step(D))
+            if progress is not None:
+                progress(len(D))
+            continue
+        if method == "cells":
+            seconds = CELLS_DEFAULT_SECONDS if time_limit is None else time_limit
+            res = _solve_step_cells(system, networks, i, j, D, target, seconds=seconds,
+                                    progress=progress)  # fmt: skip
+        else:
+            res = _solve_step(
+                system, networks, i, j, D, target,
+                next_state_in_domain=next_state_in_domain, time_limit=time_limit,
+                mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt,
+                obbt_rounds=obbt_rounds, relative_box=relative_box, workers=workers,
+                progress=progress,
+            )  # fmt: skip
+        results.append(res)
+        keep = [k for k, o in enumerate(res.offsets) if o is not None]
+        # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)
+        target = (-D[keep], -np.array([res.offsets[k] for k in keep], dtype=np.float64))
+    return PairResult(
+        agents=(int(i), int(j)),
+        steps=results,
+        seconds=time.perf_counter() - t0,
+        verified_safe=results[0].verified_safe,
+    )
+
+
+def verify_system(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    directions: ArrayLike,
+    steps: int = 1,
+    next_state_in_domain: bool = False,
+    time_limit: float | None = None,
+    progress: Callable[[int], Any] | None = None,
+    *,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    on_pair: Callable[[PairResult], Any] | None = None,
+    **kwargs: Any,
+) -> list[PairResult]:
+    """:func:`verify_pair` for every pair (``i < j``), one after another, in this process.
+
+    :param pairs: the pairs to verify (default: all, :attr:`MultiAgentSystem.pairs`).
+    :param on_pair: called with each finished :class:`PairResult` (e.g. to append it to a
+        certificate file as it completes).
+    :param kwargs: passed on to :func:`verify_pair`.
+    :return: the pair results in order.
+    """
+    out = []
+    for i, j in pairs if pairs is not None else system.pairs:
+        res = verify_pair(
+            system, networks, i, j, directions, steps, next_state_in_domain, time_limit,
+            progress, **kwargs,
+        )  # fmt: skip
+        out.append(res)
+        if on_pair is not None:
+            on_pair(res)
+    return out
