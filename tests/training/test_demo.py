@@ -12,7 +12,8 @@ from rebar_env.scenarios import make_scenario
 from shield import load_certificate, load_network
 from shield.certificate import check_policies
 from training.cli import main
-from training.demo import QUICK, DemoStageError, format_table, run_demo, with_overrides
+from training.commands.demo import format_table
+from training.demo import QUICK, DemoStageError, run_demo, with_overrides
 
 ROLLOUTS = ("rollout_verified", "rollout_random", "rollout_random_shield", "rollout_greedy",
             "rollout_greedy_shield")  # fmt: skip
