@@ -408,21 +408,17 @@ class RebarParallelEnv(ParallelEnv):
 
     @property
     def measurement(self) -> NDArray[np.float64]:
-        """The current measurement(s) ``(M, N, 4)`` float64 as a read-only view, without a copy
-        (the core replaces its arrays at every step, so a view kept from an earlier step keeps
-        that step's values). ``M = 1`` shared or ``N`` independent; the observations are these
-        values rounded to float32."""
-        view = self.core.measured[0]
-        view.flags.writeable = False
-        return view
+        """The current measurement(s) ``(M, N, 4)`` float64, a view without a copy (for a
+        wrapper's per-step check): treat it as read-only. The core replaces its arrays at every
+        step, so a view kept from an earlier step keeps that step's values. ``M = 1`` shared or
+        ``N`` independent; the observations are these values rounded to float32."""
+        return self.core.measured[0]
 
     @property
     def pair_collisions(self) -> NDArray[np.bool_]:
         """Per pair (in :attr:`MultiAgentSystem.pairs` order), whether its relative position is in
-        the collision set at the current state: ``(P,)`` bool, a read-only view."""
-        view = self.core.pair_collided[0]
-        view.flags.writeable = False
-        return view
+        the collision set at the current state: ``(P,)`` bool, a view: treat it as read-only."""
+        return self.core.pair_collided[0]
 
     def __repr__(self) -> str:
         return (
