@@ -6,7 +6,7 @@ line flag: the ``rebar`` CLI maps fields to its flags when it prints the message
 
 from __future__ import annotations
 
-__all__ = ["InputError", "ResumeError", "VerificationError"]
+__all__ = ["InputError", "MissingExtraError", "ResumeError", "VerificationError"]
 
 
 class InputError(ValueError):
@@ -40,3 +40,21 @@ class ResumeError(InputError):
 
 class VerificationError(RuntimeError):
     """HiGHS ended a MILP in a state that gives no sound answer (error, unknown, unbounded...)."""
+
+
+class MissingExtraError(ImportError):
+    """A feature needs an optional package that is not installed (``pip install
+    'rebar-env[<extra>]'``, named in the message); the ``rebar`` CLI prints the message without a
+    traceback.
+
+    :param message: what needed the package, and how to install it.
+    :param name: the missing package's import name (``"onnx"``).
+    :param extra: the extra of ``rebar-env`` that installs it (``"onnx"``).
+    """
+
+    def __init__(self, message: str, name: str, extra: str) -> None:
+        super().__init__(message, name=name)
+        self.extra = extra
+
+    def __reduce__(self):  # picklable across worker processes
+        return (type(self), (self.msg, self.name, self.extra))

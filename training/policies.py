@@ -4,13 +4,18 @@ A policy is an MLP of ``Linear`` and ``ReLU`` layers only, ``u = W_L relu(... re
 + b_L``, clipped to the control box U by whoever applies it. On disk it is what the verifier reads:
 ``agent_<i>.npz`` holding ``W0, b0, W1, b1, ...`` (torch ``Linear`` layout, via
 :func:`shield.network.save_network`) plus an optional ``agent_<i>.json`` beside it (architecture,
-scenario, agent, expert, data size, losses, and the ``sha256`` of the weights).
+scenario, agent, expert, data size, losses, and the ``sha256`` of the weights). The same
+networks as ONNX graphs (``agent_<i>.onnx``, :mod:`shield.onnx`, written by
+:func:`export_policies`) load the same way and hash the same.
 
 A *policy directory* holds one file per agent. :func:`load_policy_set` reads our own layout
-(``agent_0.npz ... agent_{N-1}.npz``) and the paper's released one
+(``agent_0.npz ... agent_{N-1}.npz``, or ``.onnx``) and the paper's released one
 (``avoid_agent_1.npz ...`` or ``avoid_agent_<k>_<epoch>.npz``, 1-based agents; the latest common
 epoch unless one is asked for), and returns a :class:`PolicySet`: a callable
 ``(B, N, D) -> (B, N, 2)`` like the experts.
+
+torch is imported by the functions that convert torch modules, not by this module, so loading
+and exporting policy files does not load it.
 """
 
 from __future__ import annotations
@@ -21,20 +26,23 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike, NDArray
-from torch import nn
 
 from rebar_env.system import MultiAgentSystem
-from shield.network import ReLUNetwork, load_network, save_network
+from shield.network import POLICY_SUFFIXES, ReLUNetwork, load_network, save_network
 from training.io import write_json
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 __all__ = [
     "FORMAT",
     "ego_transform",
+    "export_policies",
     "fold_input_affine",
     "PolicySet",
     "load_policy",
@@ -42,6 +50,7 @@ __all__ = [
     "make_mlp",
     "module_to_network",
     "network_to_module",
+    "policy_files",
     "policy_paths",
     "save_policy",
 ]
@@ -49,8 +58,8 @@ __all__ = [
 FORMAT = "rebar-relu-policy/1"
 """The ``format`` field of a policy's JSON sidecar."""
 
-_OURS = re.compile(r"^agent_(\d+)\.npz$")
-_PAPER = re.compile(r"^avoid_agent_(\d+)(?:_(\d+))?\.npz$")
+_OURS = re.compile(r"^agent_(\d+)\.(npz|onnx)$")
+_PAPER = re.compile(r"^avoid_agent_(\d+)(?:_(\d+))?\.(npz|onnx)$")
 
 
 # -- torch <-> ReLUNetwork ----------------------------------------------------------------------
@@ -58,15 +67,19 @@ def make_mlp(
     input_dim: int,
     hidden_sizes: Sequence[int],
     output_dim: int = 2,
-    dtype: torch.dtype = torch.float64,
+    dtype: torch.dtype | None = None,
 ) -> nn.Sequential:
     """``Linear, ReLU, Linear, ReLU, ..., Linear``: the only architecture the verifier accepts.
 
     :param input_dim: size of the input (the joint state, ``N * 4``).
     :param hidden_sizes: width of each hidden layer, e.g. ``[10, 10]``.
     :param output_dim: size of the output (the control, 2).
-    :param dtype: parameter dtype (float64 by default, so the ``.npz`` holds exactly what trained).
+    :param dtype: parameter dtype (``None``: float64, so the ``.npz`` holds exactly what trained).
     """
+    import torch
+    from torch import nn
+
+    dtype = torch.float64 if dtype is None else dtype
     sizes = [int(input_dim), *(int(h) for h in hidden_sizes), int(output_dim)]
     if any(s < 1 for s in sizes):
         raise ValueError(f"hidden_sizes: every layer needs at least one unit, got {sizes}")
@@ -79,6 +92,8 @@ def make_mlp(
 
 
 def _flatten(module: nn.Module) -> list[nn.Module]:
+    from torch import nn
+
     if isinstance(module, nn.Sequential):
         return [m for child in module for m in _flatten(child)]
     return [module]
@@ -92,6 +107,9 @@ def module_to_network(module: nn.Module, source: str = "<torch>") -> ReLUNetwork
     :raises ValueError: a layer other than ``Linear``/``ReLU``, two ``Linear`` without a ``ReLU``
         between them, a ``ReLU`` after the last ``Linear``, or a ``Linear`` without bias.
     """
+    import torch
+    from torch import nn
+
     weights: list[NDArray[np.float64]] = []
     biases: list[NDArray[np.float64]] = []
     pending_relu = False
@@ -122,12 +140,16 @@ def module_to_network(module: nn.Module, source: str = "<torch>") -> ReLUNetwork
     return ReLUNetwork(tuple(weights), tuple(biases), source=source)
 
 
-def network_to_module(net: ReLUNetwork, dtype: torch.dtype = torch.float64) -> nn.Sequential:
+def network_to_module(net: ReLUNetwork, dtype: torch.dtype | None = None) -> nn.Sequential:
     """The torch MLP with exactly ``net``'s weights (float64 unless asked otherwise).
 
     :param net: the network.
-    :param dtype: parameter dtype.
+    :param dtype: parameter dtype (``None``: float64).
     """
+    import torch
+    from torch import nn
+
+    dtype = torch.float64 if dtype is None else dtype
     sizes = [net.input_dim, *net.hidden_sizes, net.output_dim]
     module = make_mlp(sizes[0], sizes[1:-1], sizes[-1], dtype=dtype)
     linears = [m for m in module if isinstance(m, nn.Linear)]
@@ -176,7 +198,7 @@ def load_policy(
 ) -> tuple[ReLUNetwork, dict[str, Any] | None]:
     """Load one policy file and check its JSON sidecar if it has one.
 
-    :param path: the ``.npz``.
+    :param path: the policy file (``.npz`` or ``.onnx``).
     :param input_dim: the input size the scenario needs (checked).
     :param output_dim: the control size (checked unless ``None``).
     :return: the network and the sidecar's content (``None`` without sidecar).
@@ -220,7 +242,9 @@ def policy_paths(
     """The per-agent policy files of a directory, in agent order.
 
     Our layout ``agent_0.npz ...`` wins; otherwise the paper's ``avoid_agent_<k>[_<epoch>].npz``
-    (1-based ``k``; the highest epoch every agent has, unless ``epoch`` is given).
+    (1-based ``k``; the highest epoch every agent has, unless ``epoch`` is given). A directory is
+    read in one format: its ``.npz`` policy files if it has any, otherwise its ``.onnx`` ones
+    (``agent_0.onnx ...``, as :func:`export_policies` writes them).
 
     :param directory: the policy directory.
     :param n_agents: how many agents the scenario has.
@@ -231,7 +255,9 @@ def policy_paths(
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"policy directory not found: {d}")
-    names = sorted(p.name for p in d.iterdir() if p.suffix == ".npz")
+    found = policy_files(d)
+    suffix = found[0].suffix if found else POLICY_SUFFIXES[0]
+    names = [f.name for f in found if f.suffix == suffix]
     ours = {int(m.group(1)): d / n for n in names if (m := _OURS.match(n))}
     if ours:
         extra = sorted(i for i in ours if i >= n_agents)
@@ -239,7 +265,7 @@ def policy_paths(
             raise ValueError(
                 f"{d}: has policies for agents {extra} but the scenario has {n_agents} agents"
             )
-        missing = [f"agent_{i}.npz" for i in range(n_agents) if i not in ours]
+        missing = [f"agent_{i}{suffix}" for i in range(n_agents) if i not in ours]
         if missing:
             raise FileNotFoundError(f"{d}: missing {', '.join(missing)}")
         return [ours[i] for i in range(n_agents)]
@@ -259,7 +285,7 @@ def policy_paths(
         )
     missing = [k for k in range(1, n_agents + 1) if k not in paper]
     if missing:
-        raise FileNotFoundError(f"{d}: missing avoid_agent_{missing[0]}*.npz")
+        raise FileNotFoundError(f"{d}: missing avoid_agent_{missing[0]}*{suffix}")
     if epoch is None:
         common = set.intersection(*(set(paper[k]) for k in range(1, n_agents + 1)))
         if not common:
@@ -272,6 +298,80 @@ def policy_paths(
             raise FileNotFoundError(f"{d}: no epoch {epoch} for agent {k} (has {have})")
         out.append(paper[k][epoch])
     return out
+
+
+def policy_files(directory: str | os.PathLike) -> list[Path]:
+    """Every file of a directory named like a policy (``agent_<i>`` or
+    ``avoid_agent_<k>[_<epoch>]``, ``.npz`` or ``.onnx``): the ``.npz`` ones first, each format
+    sorted by name.
+
+    :param directory: the policy directory.
+    :raises FileNotFoundError: no such directory.
+    """
+    d = Path(directory)
+    if not d.is_dir():
+        raise FileNotFoundError(f"policy directory not found: {d}")
+    names = sorted(p.name for p in d.iterdir() if _OURS.match(p.name) or _PAPER.match(p.name))
+    return [d / n for suffix in POLICY_SUFFIXES for n in names if n.endswith(suffix)]
+
+
+def export_policies(
+    sources: Sequence[str | os.PathLike], out_dir: str | os.PathLike, suffix: str = ".onnx"
+) -> list[tuple[Path, Path, str]]:
+    """Write policy files in another format (ONNX by default), each checked by loading it back.
+
+    Every source is a policy file or a directory (all its policy files, :func:`policy_files`);
+    each network goes to ``out_dir / <its name><suffix>``, and its JSON sidecar, if it has one,
+    beside it with ``weights`` naming the new file (unless ``out_dir`` is the sidecar's own
+    folder: its ``sha256`` holds for both files). The written file is read back and must give
+    the same weights (the same ``sha256``), so a certificate of the source certifies it.
+
+    :param sources: policy files and policy directories.
+    :param out_dir: the output folder (created if needed).
+    :param suffix: the output format, ``".onnx"`` or ``".npz"``.
+    :return: ``(source, written file, sha256)`` per network.
+    :raises FileNotFoundError: a missing file or directory, or a directory without policies.
+    :raises ValueError: an unknown suffix, two sources of the same name, or a bad policy file.
+    """
+    if suffix not in POLICY_SUFFIXES:
+        raise ValueError(f"suffix: expected one of {POLICY_SUFFIXES}, got {suffix!r}")
+    files: list[Path] = []
+    for src in sources:
+        src = Path(src)
+        if src.is_dir():
+            found = policy_files(src)
+            if not found:
+                raise FileNotFoundError(f"{src}: no policy files (agent_<i>.npz, ...)")
+            files += found
+        elif src.is_file():
+            files.append(src)
+        else:
+            raise FileNotFoundError(f"policy file not found: {src}")
+    out = Path(out_dir)
+    targets: dict[Path, Path] = {}
+    for f in files:
+        target = out / (f.stem + suffix)
+        if target in targets:
+            raise ValueError(f"{f} and {targets[target]} would both be written to {target}")
+        if target.resolve() == f.resolve():
+            raise ValueError(f"{f}: is already {suffix}; choose another output folder")
+        targets[target] = f
+    written = []
+    for target, f in targets.items():
+        net = load_network(f)
+        save_network(net, target)
+        digest = net.sha256()
+        if load_network(target).sha256() != digest:
+            raise ValueError(f"{target}: does not load back to the weights of {f}")
+        side = f.with_suffix(".json")
+        if side.is_file() and side.resolve() != target.with_suffix(".json").resolve():
+            try:
+                meta = json.loads(side.read_text())
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{side}: not valid JSON ({err})") from None
+            write_json(target.with_suffix(".json"), {**meta, "weights": target.name})
+        written.append((f, target, digest))
+    return written
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,7 +457,8 @@ def load_policy_set(
 ) -> PolicySet:
     """Load a policy directory (or a list of files, one per agent) for ``system``.
 
-    :param path: a directory (see :func:`policy_paths`) or one ``.npz`` per agent.
+    :param path: a directory (see :func:`policy_paths`) or one ``.npz`` (or ``.onnx``) per
+        agent.
     :param system: the scenario's system description (sizes and control limits).
     :param epoch: the epoch to take from the paper's ``avoid_agent_<k>_<epoch>.npz`` layout.
     :raises FileNotFoundError: missing directory or file.

@@ -14,6 +14,11 @@ Examples::
     rebar verify ... --pairs 0-1,2-3 --out cert.json          # two pairs only
     rebar verify ... --resume --out cert.json                 # the rest, after an interruption
     rebar verify ... --backend ray --address auto --out cert.json
+    rebar verify --scenario rvo-pair-si --policies onnx/agent_0.onnx onnx/agent_1.onnx ...
+
+A policy file is an ``.npz`` of ``W0, b0, ...`` or an ONNX graph of ``Gemm`` (or ``MatMul`` +
+``Add``) and ``Relu`` nodes (:mod:`shield.onnx`); the certificate records each file's path and
+the sha256 of its weights, the same for both formats of one network.
 """
 
 from __future__ import annotations
@@ -46,8 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="number of agents, for scenarios of any size (circle-swap, ...)",
     )
-    parser.add_argument("--policies", nargs="+", required=True,
-                        help="one .npz policy per agent, in agent order")  # fmt: skip
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        required=True,
+        help="one policy file per agent, in agent order (.npz or .onnx)",
+    )
     parser.add_argument(
         "--directions",
         type=int,
