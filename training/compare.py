@@ -21,8 +21,9 @@ from rebar_env.scenarios import Scenario
 from shield.certificate import Certificate, load_policies, open_certificate
 from training.datasets import Policy
 from training.episodes import EVENTS, run_episodes
+from training.policies import PolicySet
 
-__all__ = ["COMPARED", "compare_shielded", "comparison_rows", "plot_comparison"]
+__all__ = ["COMPARED", "RUNS", "compare_shielded", "comparison_rows", "plot_comparison"]
 
 COMPARED = (
     ("collision_rate", "collision rate"),
@@ -51,15 +52,19 @@ def compare_shielded(
     :param seed: seeds both runs identically.
     :param kwargs: more :func:`training.episodes.run_episodes` arguments (``backup``,
         ``horizon``, ...).
-    :return: ``{"unshielded": metrics, "shielded": metrics, ...}``.
+    :return: ``{"unshielded": metrics, "shielded": metrics, "backup": metrics, ...}``: the
+        learner without and with the shield, and the certified backup alone (flag mode) on the
+        same episodes, whose own figures say how much the shield can vouch for.
     """
     cert = open_certificate(certificate, scenario.system, f"scenario {scenario.name!r}")
     if kwargs.get("backup") is None:
         kwargs["backup"] = load_policies(cert)
+    backup = PolicySet.for_system(kwargs["backup"], scenario.system)
     runs = {
-        name: run_episodes(scenario, policy, n_episodes, seed, certificate=cert, mode=mode,
+        name: run_episodes(scenario, pol, n_episodes, seed, certificate=cert, mode=mode,
                            **kwargs)  # fmt: skip
-        for name, mode in (("unshielded", "flag"), ("shielded", "shield"))
+        for name, pol, mode in (("unshielded", policy, "flag"), ("shielded", policy, "shield"),
+                                ("backup", backup, "flag"))
     }
     cert_path = None if cert.source is None else str(cert.source)
     return {
@@ -72,18 +77,25 @@ def compare_shielded(
     }
 
 
-def comparison_rows(result: dict[str, Any]) -> list[tuple[str, Any, Any]]:
-    """``(label, without shield, with shield)`` rows of a :func:`compare_shielded` result."""
-    rows = [(label, result["unshielded"][k], result["shielded"][k]) for k, label in COMPARED]
-    rows.append(
-        ("success", result["unshielded"]["success_rate"], result["shielded"]["success_rate"])
-    )
-    for key in ("agent_interventions", "collisions_after_guarded"):
-        rows.append((key.replace("_", " "), result["unshielded"][key], result["shielded"][key]))
+RUNS = ("unshielded", "shielded", "backup")
+"""The three runs of :func:`compare_shielded`, in the order of :func:`comparison_rows`."""
+
+
+def comparison_rows(result: dict[str, Any]) -> list[tuple[Any, ...]]:
+    """``(label, without shield, with shield, backup alone)`` rows of a :func:`compare_shielded`
+    result (a result without the backup's run gets ``None`` there)."""
+    runs = [result.get(name) for name in RUNS]
+
+    def row(label: str, get) -> tuple[Any, ...]:
+        return (label, *(None if r is None else get(r) for r in runs))
+
+    rows = [row(label, lambda r, k=k: r[k]) for k, label in COMPARED]
+    rows.append(row("success", lambda r: r["success_rate"]))
+    for key in ("agent_interventions", "collisions_after_guarded",
+                "collisions_after_next_step_safe"):  # fmt: skip
+        rows.append(row(key.replace("_", " "), lambda r, k=key: r.get(k)))
     for e in EVENTS:
-        rows.append(
-            (f"event {e}", result["unshielded"]["events"][e], result["shielded"]["events"][e])
-        )
+        rows.append(row(f"event {e}", lambda r, e=e: r["events"][e]))
     return rows
 
 
@@ -104,10 +116,12 @@ def plot_comparison(result: dict[str, Any], path: str | os.PathLike) -> Path:
         1, 2, figsize=(9, 3.6), gridspec_kw={"width_ratios": [len(rates), 1.2]}
     )
     x = np.arange(len(rates))
-    w = 0.38
-    colors = {"unshielded": "#9aa5b1", "shielded": "#2b7bba"}
-    labels = {"unshielded": "without shield", "shielded": "with shield"}
-    for off, name in ((-w / 2, "unshielded"), (w / 2, "shielded")):
+    w = 0.27
+    colors = {"unshielded": "#9aa5b1", "shielded": "#2b7bba", "backup": "#7fbf7f"}
+    labels = {"unshielded": "without shield", "shielded": "with shield", "backup": "backup alone"}
+    shown = [name for name in RUNS if name in result]
+    for off, name in zip(((np.arange(len(shown)) - (len(shown) - 1) / 2) * w), shown,
+                         strict=True):  # fmt: skip
         vals = [result[name][k] for k, _ in rates]
         bars = ax.bar(x + off, vals, w, label=labels[name], color=colors[name])
         ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)

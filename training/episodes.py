@@ -33,7 +33,9 @@ With a certificate (``mode="flag"``: actions pass through and the certificate re
 - ``intervention_rate`` (steps at which the shield overrode some agent), ``agent_interventions``,
   ``agent_intervention_rate``, ``events`` (counts of :data:`EVENTS`), ``guarded_steps`` and
   ``collisions_after_guarded`` (shield-mode steps whose event is ``None``, and those after which
-  some pair collides: the wrapper guarantees 0; ``None`` in flag mode), ``mean_correction_norm``
+  some pair collides: the wrapper guarantees 0; ``None`` in flag mode),
+  ``collisions_after_next_step_safe`` (the same after a ``"next_step_safe"`` step: 0 too),
+  ``mean_correction_norm``
   (mean ``|applied - proposed|`` over overridden agent-steps), ``mean_latency_us`` (the check).
 """
 
@@ -52,7 +54,7 @@ from rebar_env.env import parallel_env
 from rebar_env.scenarios import Scenario
 from shield.certificate import Certificate, open_certificate
 from shield.network import ReLUNetwork
-from shield.runtime.wrapper import MODES, ShieldWrapper
+from shield.runtime.wrapper import EVENTS, MODES, ShieldWrapper
 from training.datasets import Policy
 
 __all__ = [
@@ -63,8 +65,6 @@ __all__ = [
     "run_episodes",
 ]
 
-EVENTS = ("no_certified_option", "outside_domain")
-"""The values of ``info[agent]["shield"]["event"]`` other than ``None``."""
 
 
 def episode_seeds(seed: int, n: int) -> list[int]:
@@ -118,7 +118,8 @@ class _Tally:
             ("steps", "collision_steps", "certified_steps", "outside_domain_steps",
              "collisions_after_certified", "certified_steps_multi",
              "collisions_after_certified_multi", "intervened_steps", "agent_interventions",
-             "guarded_steps", "collisions_after_guarded"), 0,
+             "guarded_steps", "collisions_after_guarded",
+             "collisions_after_next_step_safe"), 0,
         )  # fmt: skip
         self.events = dict.fromkeys(EVENTS, 0)
         self.correction = self.latency = self.imit_sum = 0.0
@@ -169,6 +170,9 @@ class _Tally:
             "events": dict(self.events),
             "guarded_steps": c["guarded_steps"] if shielded else None,
             "collisions_after_guarded": c["collisions_after_guarded"] if shielded else None,
+            "collisions_after_next_step_safe": (
+                c["collisions_after_next_step_safe"] if shielded else None
+            ),
             "mean_correction_norm": (
                 self.correction / c["agent_interventions"] if c["agent_interventions"] else 0.0
             ),
@@ -286,6 +290,8 @@ def run_episodes(
                             c["collisions_after_guarded"] += int(collided)
                         else:
                             tally.events[event] += 1
+                            if event == "next_step_safe":
+                                c["collisions_after_next_step_safe"] += int(collided)
                 ret += [rew[a] for a in agents]
                 length += 1
                 ever_goal |= [infos[a]["goal_reached"] for a in agents]

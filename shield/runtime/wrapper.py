@@ -8,34 +8,50 @@ certified ones; the wrapper checks their hashes):
 
 * When the certificate is **verified safe** (every pair's RBPOA lies inside its collision set),
   the verified policies never collide from a non-colliding start (the paper's Lemma 1 and 2).
-* Otherwise, in ``flag`` mode: after any step at which a pair is certified (its uncertainty set
-  misses its RBPOA), that pair does not collide at the next step, if every agent runs its verified
-  policy. ``horizon = k`` certifies ``k`` steps ahead with a ``k``-step certificate.
-* In ``shield`` mode (post-posed, the simplex idea): the proposed actions of any learner are
-  accepted only if, for every pair, the exactly predicted set of next relative positions (linear
-  dynamics, the measurement-noise box of the current state, the known actions) misses both the
-  collision set and the pair's RBPOA, so the verified backup can take over safely one step
-  later, and every agent's predicted next state stays in X (where the certificate holds).
-  Otherwise the agents of each offending pair (and each agent that would leave X) switch to
-  their backup actions, and the check is repeated, growing the switched set to a fixed point.
-  A pair whose two agents both run the backup is accepted when the pair is certified now (the
-  certificate's guarantee). All agents on backup is the last resort. Hence, from a state known
-  to be in X, the step that follows an accepted or overridden step is collision-free. When no
-  option is certified (a pair offends even with every agent on backup),
-  ``info[agent]["shield"]["event"]`` says ``"no_certified_option"``, and when the true state is
-  not known to be in X (the prediction no longer bounds it) it says ``"outside_domain"``: in
-  both cases the wrapper applies the backup and does not hide it. Every step whose ``event`` is
-  ``None`` is followed by a collision-free step.
+* In ``flag`` mode: after any step at which a pair is certified (its uncertainty set misses its
+  RBPOAs of steps ``1..horizon``), that pair does not collide at the next step, if every agent
+  runs its verified policy.
+* In ``shield`` mode (post-posed, the simplex idea), every step ends in one of four ways, named
+  by ``info[agent]["shield"]["event"]``:
+
+  ``None`` (a *guarded* step)
+      The proposed actions are accepted only if, for every pair, the exactly predicted set of next
+      relative positions (linear dynamics, the measurement-noise box of the current state, the
+      known actions) misses the collision set and the pair's RBPOAs of steps ``1..horizon`` (a
+      ``horizon``-step certificate: the backup then has ``horizon`` steps of certified safety from
+      the next state), and every agent's predicted next state stays in X. Otherwise the agents
+      of each offending pair (and each agent that would leave X) switch to their backup actions,
+      and the check is repeated, growing the switched set to a fixed point; a pair whose two
+      agents both run the backup is accepted when it is certified now. **The next step is
+      collision-free.**
+  ``"next_step_safe"``
+      No certified option is left (a pair offends even with every agent on backup). The wrapper
+      does not hand control to the backup blindly: it applies, among the proposal, the backup's
+      actions and the max-margin joint action over U (:mod:`shield.runtime.emergency`, an exact
+      MILP), one whose predicted next relative-position boxes miss every collision set,
+      preferring one that keeps every agent in X, then the proposal. **The next step is
+      collision-free** (nothing is claimed beyond it).
+  ``"no_safe_action"``
+      No certified option, and no candidate is predicted collision-free: the search's bound
+      says no joint action in U keeps every pair's predicted box out of its collision set. The
+      action of largest margin is applied. **Whenever some joint action is sure to avoid
+      collision at the next step, the applied one is**: this event only happens when none is.
+  ``"outside_domain"``
+      The true state is not known to be in X (the measurement does not prove it and no earlier
+      prediction does): nothing is guaranteed; the same decision is made on the measurement's
+      box, as a best effort.
 
 The domain: the true state is known to be in X when the measurement's noise box lies in X, or
-(``track_domain``) when the previous step's exact next-state prediction did; otherwise pairs are
+(``track_domain``) when the previous step's exact next-state prediction did, or (``trust_start``)
+at the start of an episode from the env's own starts (which are clipped to X; a start given in
+``reset(options={"initial_state": ...})`` is checked against X instead); otherwise pairs are
 reported ``outside_domain`` and nothing is certified.
 
 What goes into ``info[agent]["shield"]``: ``certified`` (all pairs of the agent certified this
 step), ``uncertified_pairs``, ``outside_domain``, ``latency_us`` (the check), and in shield mode
 ``shield_intervened``, ``proposed_action``, ``applied_action``, ``correction_norm``, ``event``.
 ``info[agent]["cost"]`` keeps the env's collision cost. The final info of an episode adds
-``shield_episode`` totals (steps, interventions, certified steps, events).
+``shield_episode`` totals (steps, interventions, certified steps, one count per event).
 """
 
 from __future__ import annotations
@@ -52,12 +68,15 @@ from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import PairSets, check_policies, load_policies, open_certificate
 from shield.errors import InputError
 from shield.network import ReLUNetwork
+from shield.runtime.emergency import EmergencySearch
 from shield.runtime.online import OnlineChecker
 from shield.runtime.stack import NetworkStack
 
-__all__ = ["MODES", "ShieldWrapper"]
+__all__ = ["EVENTS", "MODES", "ShieldWrapper"]
 
 MODES = ("flag", "shield")
+EVENTS = ("next_step_safe", "no_safe_action", "outside_domain")
+"""The values of ``info[agent]["shield"]["event"]`` other than ``None`` (module docstring)."""
 RBPOA_COLOR = (255, 150, 0, 70)
 UNCERTIFIED_COLOR = (220, 30, 30, 110)
 
@@ -78,8 +97,10 @@ class ShieldWrapper(BaseParallelWrapper):
     :param track_domain: carry the proof that the true state is in X from step to step: when the
         exact prediction of the next state (the noise box of the current measurement pushed
         through the dynamics with the applied actions) lies in X, the next state is in X, so the
-        next check needs no margin from the boundary (sound; the first step of an episode still
-        needs the measurement's noise box inside X).
+        next check needs no margin from the boundary (sound).
+    :param trust_start: take the start of an episode to be in X: the env's own starts are
+        clipped to X (a start given in the reset options is checked against X instead). Off:
+        the first measurement's noise box must lie inside X.
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -94,6 +115,7 @@ class ShieldWrapper(BaseParallelWrapper):
         backend: str = "exact",
         assume_in_domain: bool = False,
         track_domain: bool = True,
+        trust_start: bool = True,
     ) -> None:
         super().__init__(env)
 
@@ -109,6 +131,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self.backend = backend
         self.assume_in_domain = bool(assume_in_domain)
         self.track_domain = bool(track_domain)
+        self.trust_start = bool(trust_start)
         self.intervention_penalty = float(intervention_penalty)
         if not cert.complete:
             missing = sorted(set(system.pairs) - set(cert.pairs))
@@ -122,13 +145,16 @@ class ShieldWrapper(BaseParallelWrapper):
         check_policies(cert, self.backup)
         self._backup_stack = NetworkStack(self.backup)
         self._backup_stacked = self._backup_stack.stacked
-        # The shield's prediction test: step 1 the collision set, step 2 the one-step RBPOA.
+        # The shield's prediction test: the collision set, then the RBPOAs of steps 1..horizon
+        # (a proposal whose predicted box misses all of them leaves the backup `horizon` steps of
+        # certified safety)
         collision = (-system.collision.H, -system.collision.d)
+        tau = self.horizon
         self._predict = OnlineChecker(
             system,
             [
-                PairSets(sets.agents, (collision[0], sets.directions[0]),
-                         (collision[1], sets.offsets[0]), (False, sets.empty[0]))
+                PairSets(sets.agents, (collision[0], *sets.directions[:tau]),
+                         (collision[1], *sets.offsets[:tau]), (False, *sets.empty[:tau]))
                 for sets in cert.pair_sets()
             ],
         )  # fmt: skip
@@ -140,7 +166,9 @@ class ShieldWrapper(BaseParallelWrapper):
         self._next_radius = growth[self._pi] + growth[self._pj]
         self._next_state_radius = np.einsum("nij,nj->ni", np.abs(system.A), system.eps)
         self._known_in_domain = False
-        self._predict_hits = self._predict.box_tester(self._next_radius, steps=2)
+        self._predict_hits = self._predict.box_tester(self._next_radius, steps=tau + 1)
+        self._collision_hits = self._predict.box_tester(self._next_radius, steps=1)
+        self._emergency = EmergencySearch(system)
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
         self._no_switch.flags.writeable = False
         self._agent_pairs = [
@@ -184,10 +212,18 @@ class ShieldWrapper(BaseParallelWrapper):
             "interventions": 0,
             "agent_interventions": 0,
             "certified_steps": 0,
-            "no_certified_option": 0,
+            **dict.fromkeys(EVENTS, 0),
             "collisions": 0,
         }
-        self._known_in_domain = False  # the first measurement must prove it
+        # The start: the env's own starts lie in X (they are clipped to it), so with trust_start
+        # the true state is known to be in X; a start given in the options is checked; otherwise
+        # the first measurement must prove it.
+        start = None if not options else options.get("initial_state")
+        if start is not None:
+            x0 = np.asarray(start, dtype=np.float64).reshape(self._system.x_low.shape)
+            self._known_in_domain = bool(self._system.in_domain(x0).all())
+        else:
+            self._known_in_domain = self.trust_start
         self._observe()
         return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
 
@@ -238,7 +274,8 @@ class ShieldWrapper(BaseParallelWrapper):
                         rewards[a] -= self.intervention_penalty
             t["interventions"] += 1
             t["agent_interventions"] += int(switched.sum())
-        t["no_certified_option"] += event == "no_certified_option"
+        if event is not None:
+            t[event] += 1
         t["collisions"] += bool(self._base.pair_collisions.any())
         self._observe()
         infos = self._annotate(infos, proposed, applied, switched, event)
@@ -355,11 +392,12 @@ class ShieldWrapper(BaseParallelWrapper):
         nothing offends, returns at once without the backup policies. Otherwise
         :meth:`_switch` grows the switched set from that first pass.
         """
-        if self._outside:
-            # The measurement no longer bounds the true state: nothing can be predicted.
-            n = self._system.n_agents
-            return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
         y = self._measurement()
+        if self._outside:
+            # The measurement no longer bounds the true state: nothing is guaranteed; the same
+            # decision as without a certified option, on the measurement's box (best effort).
+            u, switched, _ = self._no_certified_option(y, self._system.clip_control(proposed))
+            return u, switched, "outside_domain"
         u, nxt = np.empty_like(proposed), np.empty_like(y)
         # u = clip(proposed, U) (== system.clip_control), nxt = A y + B u + c, and whether every
         # pair's predicted box misses its sets and every agent's next-state box stays in X (a
@@ -390,17 +428,57 @@ class ShieldWrapper(BaseParallelWrapper):
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
                 self._next_in_domain = bool(in_domain.all())
-                return u, switched, None
+                # an agent switched to a backup action equal to its proposal is not overridden
+                return u, switched & _differs(u, proposed), None
             grown = switched | leaving
             grown[self._pi[offending]] = True
             grown[self._pj[offending]] = True
             if np.array_equal(grown, switched):
-                return backup, np.ones(n, dtype=bool), "no_certified_option"
+                return self._no_certified_option(y, proposed, backup)
             switched = grown
             u = np.where(switched[:, None], backup, proposed)
             nxt = self._next_state(y, u, clipped=True)  # backup and proposals are in U
             unsafe = self._predicted_unsafe(nxt)
             in_domain = self._predicted_in_domain(y, u, nxt)
+
+    def _no_certified_option(
+        self, y: NDArray, proposed: NDArray, backup: NDArray | None = None
+    ) -> tuple[NDArray, NDArray[np.bool_], str]:
+        """The decision when no certified option is left (module docstring).
+
+        The candidates are the (clipped) proposal, the backup's actions and the max-margin joint
+        action of :class:`~shield.runtime.emergency.EmergencySearch` (first with every agent's
+        next-state box kept in X, then without). A candidate is *safe* when its predicted next
+        relative-position boxes miss every collision set (the same conservative test as the
+        accept path); among the safe ones, those that also keep every agent in X come first,
+        then the proposal, then the larger margin. With no safe candidate, the one of largest
+        margin is applied and the event is ``"no_safe_action"``; otherwise ``"next_step_safe"``.
+
+        :param proposed: the clipped proposals ``(N, 2)``.
+        :param backup: the backup's actions, if already computed.
+        :return: the applied actions, the agents whose action is not their proposal, the event.
+        """
+        em = self._emergency
+        backup = self._backup_actions() if backup is None else backup
+
+        def judge(u: NDArray) -> tuple[bool, bool, float]:
+            nxt = self._next_state(y, u, clipped=True)
+            safe = not self._collision_hits(self._pair_centers(nxt)).any()
+            return safe, bool(self._predicted_in_domain(y, u, nxt).all()), float(
+                np.min(em.margins(y, u))
+            )
+
+        cands = [(proposed, True), (backup, False)]
+        for stay in (True, False):
+            found = em.best(y, stay_in_domain=stay)
+            if found is not None:
+                cands.append((found.u, False))
+            scored = [(judge(u), is_prop, u) for u, is_prop in cands]
+            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[0][2]))
+            (safe, in_x, margin), _, u = best
+            if safe and in_x:
+                break
+        return u, _differs(u, proposed), "next_step_safe" if safe else "no_safe_action"
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
@@ -447,3 +525,10 @@ class ShieldWrapper(BaseParallelWrapper):
                     "event": event,
                 }
         return infos
+
+
+def _differs(u: NDArray, proposed: NDArray) -> NDArray[np.bool_]:
+    """Per agent, whether the applied action is not the proposal: more than ``1e-6 (1 + |u|)``
+    apart (the backup's actions on the float64 measurement and a policy's on its float32
+    observation differ by rounding when they are the same policy)."""
+    return np.any(np.abs(u - proposed) > 1e-6 * (1.0 + np.abs(proposed)), axis=1)

@@ -58,7 +58,8 @@ class ReferenceShield(ShieldWrapper):
         certified_now = self._certified
         n = system.n_agents
         if self._outside:
-            return self._backup_actions(), np.ones(n, dtype=bool), "outside_domain"
+            u, switched, _ = self._no_certified_option(y, proposed)
+            return u, switched, "outside_domain"
         switched = np.zeros(n, dtype=bool)
         backup = None
         u = proposed
@@ -71,14 +72,15 @@ class ReferenceShield(ShieldWrapper):
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
                 self._next_in_domain = bool(in_domain.all())
-                return u, switched, None
+                changed = np.any(np.abs(u - proposed) > 1e-6 * (1 + np.abs(proposed)), axis=1)
+                return u, switched & changed, None  # overridden: a different action
             if backup is None:
                 backup = self._backup_actions()
             grown = switched | leaving
             grown[self._pi[offending]] = True
             grown[self._pj[offending]] = True
             if np.array_equal(grown, switched):
-                return backup, np.ones(n, dtype=bool), "no_certified_option"
+                return self._no_certified_option(y, proposed, backup)  # the one decision
             switched = grown
             u = np.where(switched[:, None], backup, proposed)
 
@@ -201,7 +203,9 @@ def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
     if mode == "shield":
         # every outcome of the loop was reached, so each path was compared
         seen = {k[0] for k in events}
-        assert {None, "no_certified_option", "outside_domain"} <= seen, events
+        assert None in seen and seen & {"next_step_safe", "no_safe_action"}, events
+        if not track_domain:
+            assert "outside_domain" in seen, events
         assert events.get((None, False, True), 0) > 100, events  # accepted as proposed
         assert events.get((None, True, True), 0) + events.get((None, True, False), 0) > 50
     else:

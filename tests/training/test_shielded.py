@@ -147,15 +147,16 @@ def test_evaluate_command_end_to_end(cert_path, tmp_path, capsys):
     args += ["--episodes", "12", "--seed", "2", "--out", str(out), "--plot", str(png)]
     assert main([*args, "--no-progress"]) == 0
     text = capsys.readouterr().out
-    assert "without shield" in text and "intervention rate" in text
+    assert "without shield" in text and "intervention rate" in text and "backup alone" in text
     res = json.loads(out.read_text())
+    assert res["backup"]["mode"] == "flag" and res["backup"]["episodes"] == 12
     assert res["scenario"] == SCENARIO and res["episodes"] == 12 and res["policy"] == "random"
     free, guarded = res["unshielded"], res["shielded"]
     assert free["mode"] == "flag" and guarded["mode"] == "shield"
     for m in (free, guarded):
         _check_rates(m)
         assert m["episodes"] == 12 and m["seed"] == 2
-        assert set(m["events"]) == {"no_certified_option", "outside_domain"}
+        assert set(m["events"]) == {"next_step_safe", "no_safe_action", "outside_domain"}
     assert free["intervention_rate"] == 0 and free["agent_interventions"] == 0
     assert sum(free["events"].values()) == 0
     assert guarded["collisions_after_guarded"] == 0
@@ -163,14 +164,24 @@ def test_evaluate_command_end_to_end(cert_path, tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
-def test_compare_uses_the_same_episodes_for_a_deterministic_policy(cert_path, backup_dir):
-    """The certified pair is never overridden at a certified state: both runs share step 1."""
+def test_the_backup_as_learner_is_only_overridden_when_it_would_collide(cert_path, backup_dir):
+    """The certified pair proposing its own actions: a pair that offends is switched to the
+    backup, i.e. to the same actions, so the shield changes an action only when no certified
+    option is left and the backup's own action is predicted to collide; then the shield is never
+    less safe than the backup alone, on the same episodes."""
     scenario = rebar_env.make_scenario(SCENARIO)
     policy = load_policy_set(backup_dir, scenario.system)
-    res = compare_shielded(scenario, policy, cert_path, 3, seed=0, progress=False)
-    # the backup proposing its own actions is accepted or replaced by itself: same trajectory
-    assert res["shielded"]["mean_correction_norm"] == pytest.approx(0.0, abs=1e-5)
-    assert res["shielded"]["mean_return"] == pytest.approx(res["unshielded"]["mean_return"])
+    res = compare_shielded(scenario, policy, cert_path, 12, seed=0, progress=False)
+    free, guarded = res["unshielded"], res["shielded"]
+    assert guarded["collisions_after_guarded"] == 0
+    assert guarded["collisions_after_next_step_safe"] == 0
+    assert guarded["collision_rate"] <= free["collision_rate"]
+    # overrides only at steps without a certified option whose proposal was not predicted safe
+    emergencies = guarded["events"]["next_step_safe"] + guarded["events"]["no_safe_action"]
+    emergencies += guarded["events"]["outside_domain"]
+    assert guarded["agent_interventions"] <= 2 * emergencies
+    if guarded["agent_interventions"] == 0:
+        assert guarded["mean_return"] == pytest.approx(free["mean_return"])
 
 
 def test_rollout_command_with_shield(cert_path, backup_dir, tmp_path, capsys):
@@ -277,7 +288,8 @@ def test_train_rl_with_shield_logs_shield_keys(cert_path, tmp_path):
     for key in (
         "shield/intervention_rate",
         "shield/certified_fraction",
-        "shield/event_no_certified_option",
+        "shield/event_next_step_safe",
+        "shield/event_no_safe_action",
         "shield/event_outside_domain",
         "shield/collisions_after_guarded",
     ):

@@ -108,9 +108,10 @@ def format_table(summary: dict[str, Any]) -> str:
                      f"collisions after certified: {r['collisions_after_certified']}")  # fmt: skip
         if key.endswith("_shield"):
             ev = r["events"]
-            text += (f", interventions {r['intervention_rate']:.1%}, no_certified_option "
-                     f"{ev['no_certified_option']}, outside_domain {ev['outside_domain']}, "
-                     f"collisions after guarded: {r['collisions_after_guarded']}")  # fmt: skip
+            text += (f", interventions {r['intervention_rate']:.1%}, next_step_safe "
+                     f"{ev['next_step_safe']}, no_safe_action {ev['no_safe_action']}, "
+                     f"outside_domain {ev['outside_domain']}, collisions after guarded: "
+                     f"{r['collisions_after_guarded']}")  # fmt: skip
         add(label, text)
     t = summary.get("timings_s", {})
     if t:

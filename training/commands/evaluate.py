@@ -5,6 +5,8 @@ actions pass through untouched; the certificate only reports which steps were ce
 the shield means ``shield`` mode (unsafe actions are replaced by the certified backup's). Both
 runs use the episodes of :func:`training.episodes.run_episodes` for the seed, so they start from
 the same states and see the same noise (and ``rebar rollout`` with the same seed sees them too).
+A third column runs the certified backup itself on those episodes: how often it collides and
+reaches its goals says how much of the state space the shield can vouch for.
 """
 
 from __future__ import annotations
@@ -61,9 +63,10 @@ def run(args: argparse.Namespace) -> int:
     lines = [
         f"rebar evaluate {scenario.name}: {description}, {args.episodes} episodes, "
         f"seed {args.seed}, certificate {args.shield}",
-        f"  {'':<{width}}  {'without shield':>14}  {'with shield':>14}",
+        f"  {'':<{width}}  {'without shield':>14}  {'with shield':>14}  {'backup alone':>14}",
     ]
-    lines += [f"  {k:<{width}}  {_cell(a):>14}  {_cell(b):>14}" for k, a, b in rows]
+    lines += [f"  {k:<{width}}  {_cell(a):>14}  {_cell(b):>14}  {_cell(c):>14}"
+              for k, a, b, c in rows]  # fmt: skip
     print("\n".join(lines))
     return 0
 
