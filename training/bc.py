@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from rebar_env.scenarios import Scenario
 from shield.network import ReLUNetwork
+from training.configs import BCConfig
 from training.datasets import Dataset, Policy, collect_rollouts
 from training.io import write_json
 from training.policies import (
@@ -46,40 +47,6 @@ from training.policies import (
 from training.seeding import seed_everything
 
 __all__ = ["AgentFit", "BCConfig", "BCResult", "dagger", "default_hidden_sizes", "train_bc"]
-
-
-@dataclass
-class BCConfig:
-    """Behavior-cloning hyper-parameters."""
-
-    hidden_sizes: list[int] | None = None
-    """Width of each hidden ReLU layer; ``None``: [10, 10] for two agents, [20, 20] otherwise."""
-    shared: bool = False
-    """Train one network for all agents on ego-centric inputs instead of one per agent."""
-    epochs: int = 60
-    """Maximum passes over the training split."""
-    batch_size: int = 2048
-    """Minibatch size."""
-    lr: float = 3e-3
-    """Adam learning rate."""
-    weight_decay: float = 1e-6
-    """Adam weight decay (L2)."""
-    val_fraction: float = 0.1
-    """Share of the samples held out for validation (and early stopping)."""
-    patience: int = 8
-    """Stop after this many epochs without a validation improvement."""
-    lr_patience: int = 3
-    """Halve the learning rate after this many epochs without improvement."""
-    min_rel_improvement: float = 1e-3
-    """A validation loss counts as better if it is below ``best * (1 - this)``."""
-    steps_per_epoch: int | None = None
-    """Cap on minibatches per epoch (``None``: the whole training split)."""
-    seed: int = 0
-    """Seed for the split, the initialisation and the minibatch order."""
-    threads: int | None = 1
-    """torch CPU threads (``None`` leaves torch's default)."""
-    progress: bool = True
-    """Show tqdm progress bars with the losses."""
 
 
 def default_hidden_sizes(scenario: Scenario) -> list[int]:

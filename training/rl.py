@@ -31,7 +31,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ from torch import nn
 from rebar_env.scenarios import Scenario
 from shield.certificate import Certificate, load_policies, open_certificate
 from shield.network import ReLUNetwork
+from training.configs import RLConfig
 from training.io import write_json
 from training.policies import (
     PolicySet,
@@ -62,44 +63,6 @@ __all__ = [
     "train_rl_shielded",
     "warm_start_actor",
 ]
-
-
-@dataclass
-class RLConfig:
-    """PPO hyper-parameters (SB3 names where they exist)."""
-
-    total_timesteps: int = 200_000
-    """Environment steps summed over all slots."""
-    n_envs: int = 16
-    """Batched environments; SB3 sees ``n_envs * N`` slots."""
-    pi: list[int] = field(default_factory=lambda: [20, 20])
-    """Hidden sizes of the actor (ReLU)."""
-    vf: list[int] = field(default_factory=lambda: [64, 64])
-    """Hidden sizes of the critic (ReLU)."""
-    n_steps: int = 128
-    """Rollout length per slot between updates."""
-    batch_size: int = 256
-    """PPO minibatch size."""
-    n_epochs: int = 10
-    """PPO epochs per update."""
-    learning_rate: float = 3e-4
-    """Adam learning rate."""
-    gamma: float = 0.99
-    """Discount."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
-    ent_coef: float = 0.0
-    """Entropy bonus."""
-    log_std_init: float = -0.5
-    """Initial log standard deviation of the Gaussian actor."""
-    seed: int = 0
-    """Seed for torch, numpy and the environments."""
-    ego: bool = True
-    """Ego-centric observations (needed for parameter sharing under a shared measurement)."""
-    device: str = "cpu"
-    """torch device."""
-    progress: bool = True
-    """SB3's progress bar (tqdm/rich)."""
 
 
 def make_ppo(scenario: Scenario, config: RLConfig) -> Any:

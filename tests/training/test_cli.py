@@ -150,3 +150,73 @@ def test_bad_inputs_exit_2(argv, message, tmp_path, capsys):
     assert main([*argv, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"rebar {argv[0]}: error:") and message in err
+
+
+# -- an instant CLI: torch and SB3 load only in the commands that need them ------------------------
+
+HEAVY = ("torch", "stable_baselines3")
+
+
+def _loaded_after(code: str) -> list[str]:
+    """The heavy modules in ``sys.modules`` after running ``code`` in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    probe = f"{code}\nimport json, sys\nprint(json.dumps([m for m in {HEAVY} if m in sys.modules]))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, timeout=120)  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_import_and_parser_do_not_load_torch():
+    code = "import training.cli\ntraining.cli.build_parser()"
+    assert _loaded_after(code) == []
+
+
+def test_help_of_every_command_does_not_load_torch():
+    code = (
+        "import contextlib, io\nfrom training.cli import COMMANDS, main\n"
+        "for name in [None, *(c.replace('_', '-') for c in COMMANDS)]:\n"
+        "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+        "        main(['--help'] if name is None else [name, '--help'])"
+    )
+    assert _loaded_after(code) == []
+
+
+def test_config_defaults_are_the_algorithms_configs():
+    """The CLI reads its defaults from the torch-free configs; the algorithms use the same
+    classes (re-exported), so the defaults cannot drift apart."""
+    from training import bc, configs, rl
+    from training.cli import build_parser
+
+    assert bc.BCConfig is configs.BCConfig and rl.RLConfig is configs.RLConfig
+    args = build_parser().parse_args(["train-rl"])
+    d = configs.RLConfig()
+    assert (args.timesteps, args.n_envs, args.lr, args.pi) == (
+        d.total_timesteps, d.n_envs, d.learning_rate, d.pi)  # fmt: skip
+    args = build_parser().parse_args(["train-bc"])
+    b = configs.BCConfig()
+    assert (args.epochs, args.batch_size, args.lr, args.patience) == (
+        b.epochs, b.batch_size, b.lr, b.patience)  # fmt: skip
+
+
+def test_commands_without_torch_run_without_it(tmp_path):
+    """``rebar rollout`` of a policy directory and ``rebar export`` never import torch."""
+    import importlib.util
+
+    from shield.network import ReLUNetwork
+    from training.policies import save_policy
+
+    r = np.random.default_rng(0)
+    pols, out = str(tmp_path / "p"), str(tmp_path / "o")
+    for i in range(2):
+        w = (r.normal(size=(4, 8)), r.normal(size=(2, 4)))
+        net = ReLUNetwork(w, (np.zeros(4), np.zeros(2)))
+        save_policy(net, tmp_path / "p" / f"agent_{i}.npz")
+    code = (
+        "from training.cli import main\n"
+        f"assert main(['rollout', '--policies', {pols!r}, '--episodes', '1', '--no-progress']) == 0"
+    )
+    if importlib.util.find_spec("onnx") is not None:
+        code += f"\nassert main(['export', {pols!r}, '--onnx', {out!r}]) == 0"
+    assert _loaded_after(code) == []

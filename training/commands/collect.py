@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 
 from training.commands._util import add_common, scenario_of, table, write_summary
-from training.datasets import collect_rollouts, collect_uniform, get_expert
 
 NAME = "collect"
 HELP = "collect a behavior-cloning dataset (uniform states in X and/or expert rollouts)"
@@ -33,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Collect, save atomically, print a table, write the JSON summary."""
+    from training.datasets import collect_rollouts, collect_uniform, get_expert
+
     scenario = scenario_of(args)
     expert = get_expert(args.expert, scenario)
     name = scenario.expert if args.expert == "default" else args.expert

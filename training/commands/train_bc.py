@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.bc import BCConfig, dagger, train_bc
 from training.commands._util import add_common, int_list, scenario_of, table
-from training.datasets import collect_rollouts, collect_uniform, get_expert, load_dataset
+from training.configs import BCConfig
 
 NAME = "train-bc"
 HELP = "clone an expert into ReLU policies the verifier reads (agent_<i>.npz + .json)"
@@ -51,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Collect (or load) data, train, save the policies and ``summary.json``, print a table."""
+    from training.bc import dagger, train_bc  # torch: loaded by the command that needs it
+    from training.datasets import collect_rollouts, collect_uniform, get_expert, load_dataset
+
     scenario = scenario_of(args)
     expert = get_expert(args.expert, scenario)
     name = scenario.expert if args.expert == "default" else args.expert

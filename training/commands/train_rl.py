@@ -13,9 +13,7 @@ import argparse
 from pathlib import Path
 
 from training.commands._util import add_common, int_list, scenario_of, table, write_summary
-from training.episodes import run_episodes
-from training.policies import load_policy_set
-from training.rl import RLConfig, train_rl, train_rl_shielded
+from training.configs import RLConfig
 
 NAME = "train-rl"
 HELP = "train a parameter-shared PPO policy with a verifiable ReLU actor"
@@ -66,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Train, export, evaluate, print a table and write ``summary.json``."""
+    from training.episodes import run_episodes
+    from training.policies import load_policy_set
+    from training.rl import train_rl, train_rl_shielded  # torch and SB3: here, not for --help
+
     scenario = scenario_of(args)
     out = Path(args.out or f"runs/ppo-{scenario.name}")
     init = load_policy_set(args.init, scenario.system) if args.init else None

@@ -1,0 +1,84 @@
+"""The hyper-parameters of behavior cloning and PPO, one dataclass each, with a docstring per field.
+
+They live here, apart from the algorithms (:mod:`training.bc`, :mod:`training.rl`, which import
+torch and Stable-Baselines3), so the ``rebar`` CLI can show their defaults in ``--help`` without
+loading either. Both are re-exported by their algorithm's module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+__all__ = ["BCConfig", "RLConfig"]
+
+
+@dataclass
+class BCConfig:
+    """Behavior-cloning hyper-parameters."""
+
+    hidden_sizes: list[int] | None = None
+    """Width of each hidden ReLU layer; ``None``: [10, 10] for two agents, [20, 20] otherwise."""
+    shared: bool = False
+    """Train one network for all agents on ego-centric inputs instead of one per agent."""
+    epochs: int = 60
+    """Maximum passes over the training split."""
+    batch_size: int = 2048
+    """Minibatch size."""
+    lr: float = 3e-3
+    """Adam learning rate."""
+    weight_decay: float = 1e-6
+    """Adam weight decay (L2)."""
+    val_fraction: float = 0.1
+    """Share of the samples held out for validation (and early stopping)."""
+    patience: int = 8
+    """Stop after this many epochs without a validation improvement."""
+    lr_patience: int = 3
+    """Halve the learning rate after this many epochs without improvement."""
+    min_rel_improvement: float = 1e-3
+    """A validation loss counts as better if it is below ``best * (1 - this)``."""
+    steps_per_epoch: int | None = None
+    """Cap on minibatches per epoch (``None``: the whole training split)."""
+    seed: int = 0
+    """Seed for the split, the initialisation and the minibatch order."""
+    threads: int | None = 1
+    """torch CPU threads (``None`` leaves torch's default)."""
+    progress: bool = True
+    """Show tqdm progress bars with the losses."""
+
+
+@dataclass
+class RLConfig:
+    """PPO hyper-parameters (SB3 names where they exist)."""
+
+    total_timesteps: int = 200_000
+    """Environment steps summed over all slots."""
+    n_envs: int = 16
+    """Batched environments; SB3 sees ``n_envs * N`` slots."""
+    pi: list[int] = field(default_factory=lambda: [20, 20])
+    """Hidden sizes of the actor (ReLU)."""
+    vf: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden sizes of the critic (ReLU)."""
+    n_steps: int = 128
+    """Rollout length per slot between updates."""
+    batch_size: int = 256
+    """PPO minibatch size."""
+    n_epochs: int = 10
+    """PPO epochs per update."""
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    log_std_init: float = -0.5
+    """Initial log standard deviation of the Gaussian actor."""
+    seed: int = 0
+    """Seed for torch, numpy and the environments."""
+    ego: bool = True
+    """Ego-centric observations (needed for parameter sharing under a shared measurement)."""
+    device: str = "cpu"
+    """torch device."""
+    progress: bool = True
+    """SB3's progress bar (tqdm/rich)."""
