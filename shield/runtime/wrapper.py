@@ -427,7 +427,12 @@ class ShieldWrapper(BaseParallelWrapper):
             offending = unsafe & ~(both_backup & certified_now)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
-                self._next_in_domain = bool(in_domain.all())
+                if not in_domain.all():
+                    # certified, but a backup action leaves X (after which nothing can be
+                    # certified): an action that stays in X and is sure to avoid collision at
+                    # the next step is preferred, if there is one
+                    return self._no_certified_option(y, proposed, backup, guarded=u)
+                self._next_in_domain = True
                 # an agent switched to a backup action equal to its proposal is not overridden
                 return u, switched & _differs(u, proposed), None
             grown = switched | leaving
@@ -442,20 +447,28 @@ class ShieldWrapper(BaseParallelWrapper):
             in_domain = self._predicted_in_domain(y, u, nxt)
 
     def _no_certified_option(
-        self, y: NDArray, proposed: NDArray, backup: NDArray | None = None
-    ) -> tuple[NDArray, NDArray[np.bool_], str]:
-        """The decision when no certified option is left (module docstring).
+        self,
+        y: NDArray,
+        proposed: NDArray,
+        backup: NDArray | None = None,
+        guarded: NDArray | None = None,
+    ) -> tuple[NDArray, NDArray[np.bool_], str | None]:
+        """The decision when no certified option is left that keeps every agent in X (module
+        docstring).
 
-        The candidates are the (clipped) proposal, the backup's actions and the max-margin joint
+        The candidates are the (clipped) proposal, the backup's actions, the max-margin joint
         action of :class:`~shield.runtime.emergency.EmergencySearch` (first with every agent's
-        next-state box kept in X, then without). A candidate is *safe* when its predicted next
+        next-state box kept in X, then without) and, if given, the ``guarded`` action of the
+        switching (certified, but leaving X). A candidate is *safe* when its predicted next
         relative-position boxes miss every collision set (the same conservative test as the
         accept path); among the safe ones, those that also keep every agent in X come first,
-        then the proposal, then the larger margin. With no safe candidate, the one of largest
-        margin is applied and the event is ``"no_safe_action"``; otherwise ``"next_step_safe"``.
+        then the guarded action, then the proposal, then the larger margin. With no safe
+        candidate, the one of largest margin is applied and the event is ``"no_safe_action"``;
+        otherwise ``"next_step_safe"`` (``None`` when the guarded action is chosen).
 
         :param proposed: the clipped proposals ``(N, 2)``.
         :param backup: the backup's actions, if already computed.
+        :param guarded: the switching's certified action, if it leaves X.
         :return: the applied actions, the agents whose action is not their proposal, the event.
         """
         em = self._emergency
@@ -468,16 +481,22 @@ class ShieldWrapper(BaseParallelWrapper):
                 np.min(em.margins(y, u))
             )
 
-        cands = [(proposed, True), (backup, False)]
+        # (action, is the guarded one, is the proposal)
+        cands = [(proposed, False, True), (backup, False, False)]
+        if guarded is not None:
+            cands.append((guarded, True, False))
         for stay in (True, False):
             found = em.best(y, stay_in_domain=stay)
             if found is not None:
-                cands.append((found.u, False))
-            scored = [(judge(u), is_prop, u) for u, is_prop in cands]
-            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[0][2]))
-            (safe, in_x, margin), _, u = best
+                cands.append((found.u, False, False))
+            scored = [(judge(u), is_guarded, is_prop, u) for u, is_guarded, is_prop in cands]
+            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2]))
+            (safe, in_x, _), chose_guarded, _, u = best
             if safe and in_x:
                 break
+        if chose_guarded:  # certified: the backup keeps its guarantee, X is left
+            self._next_in_domain = False
+            return u, _differs(u, proposed), None
         return u, _differs(u, proposed), "next_step_safe" if safe else "no_safe_action"
 
     def _annotate(self, infos, proposed, applied, switched, event):

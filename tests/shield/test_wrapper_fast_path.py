@@ -71,7 +71,11 @@ class ReferenceShield(ShieldWrapper):
             in_domain = self._predicted_in_domain(y, u, nxt)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
-                self._next_in_domain = bool(in_domain.all())
+                if not in_domain.all():  # certified but leaving X: the one decision
+                    if backup is None:
+                        backup = self._backup_actions()
+                    return self._no_certified_option(y, proposed, backup, guarded=u)
+                self._next_in_domain = True
                 changed = np.any(np.abs(u - proposed) > 1e-6 * (1 + np.abs(proposed)), axis=1)
                 return u, switched & changed, None  # overridden: a different action
             if backup is None:

@@ -44,7 +44,10 @@ def test_collect_train_rollout(tmp_path, capsys):
         main(["train-bc", "--data", str(data), "--epochs", "2", "--out", str(out), "--no-progress"])
         == 0
     )
-    assert "val loss" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "val loss" in printed and "own episodes (100): collisions" in printed
+    # two epochs on 3,000 samples: a pair that does not reach its goals, and the warning says so
+    assert "a poor backup for the runtime shield" in printed
     s = json.loads((out / "summary.json").read_text())
     assert s["val_loss"] > 0 and s["data_size"] == summary["n_samples"]
     assert {p.name for p in out.iterdir()} >= {"agent_0.npz", "agent_1.npz", "agent_0.json"}

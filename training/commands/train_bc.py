@@ -46,6 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=d.weight_decay, help="weight decay")
     parser.add_argument("--patience", type=int, default=d.patience, help="early-stop patience")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="held out")
+    parser.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=100,
+        help="seeded episodes of the trained policies at the end: their own collision and goal "
+        "rates, and a warning when they make a poor backup for the shield (0: skip)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,5 +117,42 @@ def run(args: argparse.Namespace) -> int:
     ]
     for a in s["agents"]:
         rows.append((f"agent_{a['agent']} val / epochs", f"{a['val_loss']:.6g} / {a['epochs']}"))
+    warning = None
+    if args.eval_episodes > 0:
+        from training.episodes import run_episodes
+
+        own = run_episodes(scenario, result.policies, args.eval_episodes, args.seed,
+                           expert=expert, progress=args.progress, desc="own episodes")  # fmt: skip
+        rows += [
+            (f"own episodes ({args.eval_episodes}): collisions", f"{own['collision_rate']:.1%}"),
+            ("own episodes: all goals reached", f"{own['goal_reach_rate']:.1%}"),
+            ("own episodes: imitation MSE", own["imitation_mse"]),
+        ]
+        warning = backup_warning(own)
     print(table(rows, "rebar train-bc"))
+    if warning:
+        print(warning)
     return 0
+
+
+POOR_COLLISIONS = 0.02
+"""A pair that collides in more of its own episodes than this is a poor backup."""
+POOR_GOALS = 0.9
+"""A pair that reaches its goals in fewer of its own episodes than this is a poor backup."""
+
+
+def backup_warning(own: dict) -> str | None:
+    """The warning for a trained pair that makes a poor backup of the runtime shield (``None``:
+    a good one): it collides in more than 2% of its own episodes or reaches its goals in fewer
+    than 90%.
+
+    :param own: the pair's own :func:`training.episodes.run_episodes` metrics.
+    """
+    if own["collision_rate"] <= POOR_COLLISIONS and own["goal_reach_rate"] >= POOR_GOALS:
+        return None
+    return (
+        f"warning: these policies collide in {own['collision_rate']:.0%} of their own episodes "
+        f"and reach their goals in {own['goal_reach_rate']:.0%}: a poor backup for the runtime "
+        "shield (it can only vouch for states the backup handles). Train with more data, e.g. "
+        "--samples 500000 --rollout-episodes 2000 --hidden 8,8 --epochs 40 (docs/train.md)"
+    )
