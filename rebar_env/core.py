@@ -30,6 +30,11 @@ where ``dist`` is the L2 distance of the agent's position to its goal.
 
 Resetting is explicit: the core never auto-resets. A vectorised wrapper calls
 ``reset(mask=done)`` after reading the terminal observations it needs.
+
+A step is the dynamics (:meth:`MultiAgentSystem.step`, numpy), one draw of the measurement noise
+from :attr:`BatchedCore.rng`, then one compiled loop (:func:`rebar_env.kernels.step`) for the
+measurement, the observations, the flags, the rewards and the episode ends: the same numbers,
+bit for bit, as the numpy operations it replaced, in one call instead of about fifty.
 """
 
 from __future__ import annotations
@@ -115,7 +120,13 @@ class BatchedCore:
     (``state``, ``measured``, ``goal_reached``, ``pair_collided``, ``collided``,
     ``out_of_domain``, ``terminated``, ``truncated``, ``steps``, ``last_control``) hold the
     current values. They are replaced (not mutated in place) on each step, so arrays a caller kept
-    from an earlier step stay valid; treat them as read-only (copy before modifying).
+    from an earlier step stay valid; treat them as read-only (copy before modifying). A step's
+    arrays are slices of a block allocated every few steps (at most 64 KiB), not arrays of their
+    own.
+
+    The kernels are numba functions (:mod:`rebar_env.kernels`): the first core of a process
+    imports numba and loads them (about 1 s; compiled once per machine, about 5 s, into
+    ``__pycache__``).
 
     For speed at large ``N`` with the shared model, feed policies :attr:`shared_obs` ``(B, D)``
     rather than :attr:`observations` ``(B, N, D)`` (which repeats it ``N`` times).
@@ -166,18 +177,51 @@ class BatchedCore:
         self._goal_radius = float(scenario.goal_radius)
         self._pair_i, self._pair_j = sys_.pair_index
         self.n_pairs = int(self._pair_i.shape[0])
-        # Per-agent collision flags by segmented ORs over the pair list: pairs are sorted by i,
-        # and ``_by_j`` reorders them by j; ``_*_starts`` are the segment starts.
-        self._by_j = np.argsort(self._pair_j, kind="stable")
-        self._i_agents, self._i_starts = np.unique(self._pair_i, return_index=True)
-        self._j_agents, self._j_starts = np.unique(self._pair_j[self._by_j], return_index=True)
-        self._H = [(float(h0), float(h1)) for h0, h1 in sys_.collision.H]
+        self._H = [(float(h0), float(h1)) for h0, h1 in sys_.collision.H]  # for in_collision
         self._d = [float(v) for v in sys_.collision.d]
-        self._eps = sys_.eps
         self._has_noise = bool(np.any(sys_.eps > 0))
-        self._x_low, self._x_high = sys_.x_low, sys_.x_high
+        # The compiled kernels (numba: imported here, not by ``import rebar_env``) and their
+        # constants, C-contiguous and of one dtype each so that one compiled version serves.
+        from rebar_env import kernels
+
+        self._kernels = kernels
+
+        def f64(a: ArrayLike) -> NDArray[np.float64]:
+            return np.ascontiguousarray(a, dtype=np.float64)
+
+        low, high = f64(sys_.x_low), f64(sys_.x_high)
+        facets, offsets = f64(sys_.collision.H).reshape(-1, 2), f64(sys_.collision.d).reshape(-1)
+        pair_i = np.ascontiguousarray(self._pair_i, dtype=np.int64)
+        pair_j = np.ascontiguousarray(self._pair_j, dtype=np.int64)
+        self._k_u_low, self._k_u_high = f64(sys_.u_low), f64(sys_.u_high)
+        self._k_measure = (self._has_noise, f64(sys_.eps), low, high)
+        self._k_flags = (f64(self.goals), self._goal_radius, low, high, pair_i, pair_j, facets,
+                         offsets, kernels.facet_kinds(facets))  # fmt: skip
+        self._k_step = self._k_measure + self._k_flags[:2] + self._k_flags[4:]
+        self._no_noise = np.zeros((1, 1, 1, 1))  # the kernels' noise argument without noise
+        self._no_obs = np.zeros((1, 1, 1), dtype=np.float32)
 
         b = self.batch_size
+        # Every step's arrays are new ones, sliced from blocks of ``_pool_len`` steps (at most
+        # 64 KiB a block; one np.empty per block instead of twelve per step).
+        self._specs = (
+            ((b, n, 2), np.float64),  # last_control
+            ((b, self.n_measurements, n, 4), np.float64),  # measured
+            ((b, n, self.obs_dim), np.float32),  # observations
+            ((b, n), np.float64),  # goal distances
+            ((b, n), np.bool_),  # goal_reached
+            ((b, self.n_pairs), np.bool_),  # pair_collided
+            ((b, n), np.bool_),  # collided
+            ((b, n), np.bool_),  # out_of_domain
+            ((b, n), np.float64),  # rewards
+            ((b,), np.bool_),  # terminated
+            ((b,), np.bool_),  # truncated
+            ((b,), np.int64),  # steps
+        )
+        per_step = sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in self._specs)
+        self._pool_len = max(1, min(64, 65536 // per_step))
+        self._pool: list[NDArray[Any]] = []
+        self._slot = self._pool_len  # the first step allocates a block
         self.state = np.zeros((b, n, 4))
         self.measured = np.zeros((b, self.n_measurements, n, 4))
         self.last_control = np.zeros((b, n, 2))
@@ -223,18 +267,14 @@ class BatchedCore:
 
     # -- measurement --------------------------------------------------------------------------
     def _measure(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``clip(x + e, X)`` with ``e`` uniform in the eps box: ``(b, M, N, 4)``."""
-        b = x.shape[0]
-        shape = (b, self.n_measurements, self.n_agents, 4)
-        if self._has_noise:
-            noise = self.rng.uniform(-1.0, 1.0, size=shape)
-            noise *= self._eps
-            noise += x[:, None]
-        else:
-            noise = np.broadcast_to(x[:, None], shape).copy()
-        np.minimum(noise, self._x_high, out=noise)  # == clip(., X): exact, cheaper than np.clip
-        np.maximum(noise, self._x_low, out=noise)
-        return noise
+        """``clip(x + e * eps, X)`` with ``e`` uniform in ``[-1, 1]``: ``(b, M, N, 4)`` (``e`` is
+        drawn as ``rng.uniform(-1, 1)`` draws it: ``-1 + 2 rng.random()``)."""
+        shape = (x.shape[0], self.n_measurements, self.n_agents, 4)
+        noise = self.rng.random(shape) if self._has_noise else self._no_noise
+        out = np.empty(shape)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        self._kernels.measure(x, noise, *self._k_measure, out, self._no_obs, False)
+        return out
 
     # -- episode control ----------------------------------------------------------------------
     def reset(
@@ -282,21 +322,22 @@ class BatchedCore:
             if not np.all(np.isfinite(x0)):
                 raise ValueError("initial_state: contains NaN or infinite values")
         # Replace (never mutate) the per-step arrays, so arrays handed out earlier stay valid.
-        state = self.state.copy()
-        state[idx] = x0
-        measured = self.measured.copy()
-        measured[idx] = self._measure(x0)
-        self.state, self.measured = state, measured
-        for name, fill in (
-            ("last_control", 0.0),
-            ("rewards", 0.0),
-            ("terminated", False),
-            ("truncated", False),
-            ("steps", 0),
-        ):
-            arr = getattr(self, name).copy()
-            arr[idx] = fill
-            setattr(self, name, arr)
+        names = ("last_control", "rewards", "terminated", "truncated", "steps")
+        if mask is None:  # every environment: new arrays outright
+            self.state, self.measured = x0, self._measure(x0)  # x0 is a new float64 array
+            for name in names:
+                old = getattr(self, name)
+                setattr(self, name, np.zeros(old.shape, dtype=old.dtype))
+        else:
+            state = self.state.copy()
+            state[idx] = x0
+            measured = self.measured.copy()
+            measured[idx] = self._measure(x0)
+            self.state, self.measured = state, measured
+            for name in names:
+                arr = getattr(self, name).copy()
+                arr[idx] = 0
+                setattr(self, name, arr)
         self._dist = self._update_flags(self.state)
         self._ready = True
         return self.observations
@@ -356,29 +397,36 @@ class BatchedCore:
         dict[str, NDArray[Any]],
     ]:
         """:meth:`step` without input checks: ``u`` is a finite float64 ``(B, N, 2)`` array."""
-        u = self.system.clip_control(u)
-        x = self.system.step(self.state, u, clipped=True)
-        self.state = x
-        self.last_control = u
-        self.measured = self._measure(x)
-        dist = self._update_flags(x)
+        obs = self._advance_arrays(u)
+        return obs, self.rewards, self.terminated, self.truncated, self.info()
+
+    def _advance_arrays(self, u: NDArray[np.float64]) -> NDArray[np.float32]:
+        """:meth:`_advance` without building ``info``: updates every per-step array (each a new
+        one) and returns the observations ``(B, N, D)``."""
+        kernels = self._kernels
+        k = self._slot
+        if k == self._pool_len:
+            self._pool = [np.empty((self._pool_len, *shape), dtype) for shape, dtype in self._specs]
+            k = 0
+        self._slot = k + 1
+        uc, measured, obs, dist, goal, pc, col, ood, rew, term, trunc, steps = [
+            p[k] for p in self._pool
+        ]
+        kernels.clip(u, self._k_u_low, self._k_u_high, uc)  # == system.clip_control(u)
+        u = uc
+        x = np.ascontiguousarray(self.system.step(self.state, u, clipped=True))
+        shape = measured.shape
+        noise = self.rng.random(shape) if self._has_noise else self._no_noise
         rc = self.reward_config
-        rew = self._dist - dist
-        if rc.progress_weight != 1.0:
-            rew *= rc.progress_weight
-        if rc.collision_penalty:
-            rew -= rc.collision_penalty * self.collided
-        if rc.control_cost:
-            rew -= rc.control_cost * np.einsum("bni,bni->bn", u, u)
-        self._dist = dist
-        self.rewards = rew
-        self.steps = self.steps + 1
-        term = self.goal_reached.all(axis=1)
-        if self.terminate_on_collision:
-            term |= self.pair_collided.any(axis=1)
-        self.terminated = term
-        self.truncated = (self.steps >= self.max_steps) & ~term
-        return self.observations, rew, self.terminated, self.truncated, self.info()
+        kernels.step(x, u, noise, *self._k_step, self._dist, self.steps,
+                     rc.progress_weight, rc.collision_penalty, rc.control_cost, self.max_steps,
+                     self.terminate_on_collision,
+                     measured, obs, dist, goal, pc, col, ood, rew, term, trunc, steps)  # fmt: skip
+        self.state, self.last_control, self.measured = x, u, measured
+        self.goal_reached, self.pair_collided, self.collided = goal, pc, col
+        self.out_of_domain, self._dist, self.rewards, self.steps = ood, dist, rew, steps
+        self.terminated, self.truncated = term, trunc
+        return obs
 
     def info(self) -> dict[str, NDArray[Any]]:
         """The current per-step arrays (see :meth:`step`)."""
@@ -430,20 +478,16 @@ class BatchedCore:
         return out
 
     def _update_flags(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Recompute goal / collision / domain flags; return the goal distances (B, N)."""
-        d = x[..., _POS] - self.goals
-        dist = np.hypot(d[..., 0], d[..., 1])  # no overflow for agents far away
-        self.goal_reached = dist <= self._goal_radius
-        pc = self.in_collision(x)
-        self.pair_collided = pc
-        if self.n_pairs:
-            col = np.zeros((x.shape[0], self.n_agents), dtype=bool)
-            col[:, self._i_agents] = np.logical_or.reduceat(pc, self._i_starts, axis=1)
-            col[:, self._j_agents] |= np.logical_or.reduceat(
-                pc[:, self._by_j], self._j_starts, axis=1
-            )
-            self.collided = col
-        self.out_of_domain = ~((x >= self._x_low) & (x <= self._x_high)).all(axis=-1)
+        """Recompute goal / collision / domain flags (new arrays); return the goal distances
+        ``(B, N)`` (L2, by ``hypot``: no overflow for agents far away)."""
+        b, n = x.shape[0], self.n_agents
+        dist = np.empty((b, n))
+        goal, col, ood = (np.empty((b, n), dtype=bool) for _ in range(3))
+        pc = np.empty((b, self.n_pairs), dtype=bool)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        self._kernels.flags(x, *self._k_flags, dist, goal, pc, col, ood)
+        self.goal_reached, self.pair_collided, self.collided = goal, pc, col
+        self.out_of_domain = ood
         return dist
 
     def __repr__(self) -> str:

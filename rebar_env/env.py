@@ -227,6 +227,7 @@ class RebarParallelEnv(ParallelEnv):
             render_fps=self.metadata["render_fps"],
         )
         self._action_buf = np.zeros((1, n, 2))
+        self._all_finite = self.core._kernels.all_finite  # compiled: no NaN or inf in (1, N, 2)
         self._np_random: np.random.Generator | None = None
         self._np_random_seed: int | None = None
 
@@ -320,7 +321,7 @@ class RebarParallelEnv(ParallelEnv):
         if len(actions) != len(self.possible_agents):
             extra = sorted(set(actions) - set(self.possible_agents), key=str)
             raise ValueError(f"actions: unknown agent(s) {extra}")
-        if not np.isfinite(buf).all():
+        if not self._all_finite(buf):
             bad = int(np.argwhere(~np.isfinite(buf[0]).all(axis=1))[0, 0])
             raise ValueError(
                 f"actions[{self.possible_agents[bad]!r}]: NaN or infinite control "
@@ -340,11 +341,12 @@ class RebarParallelEnv(ParallelEnv):
         :param controls: the controls; clipped to U before use, like :meth:`step`'s.
         :return: the same five dicts as :meth:`step`.
         """
-        obs, rew, term, trunc, _ = self.core._advance(controls)
+        core = self.core
+        obs = core._advance_arrays(controls)
         agents = self.agents
         observations = dict(zip(agents, obs[0], strict=True))
-        rewards = dict(zip(agents, rew[0].tolist(), strict=True))
-        done_t, done_tr = bool(term[0]), bool(trunc[0])
+        rewards = dict(zip(agents, core.rewards[0].tolist(), strict=True))
+        done_t, done_tr = bool(core.terminated[0]), bool(core.truncated[0])
         terminations = dict.fromkeys(agents, done_t)
         truncations = dict.fromkeys(agents, done_tr)
         infos = self._infos()
