@@ -42,6 +42,9 @@ SCENARIOS = {
     "circle-swap": {"n_agents": 4},
 }
 """Scenario name -> overrides."""
+STEPS = {"circle-swap": 1}
+"""Certificate steps where they differ from ``--steps`` (six pairs: one step keeps the first run
+of the benchmark within tens of minutes)."""
 
 BACKUPS = {
     # the sizes of docs/shielded-rl.md (a good backup in a few minutes on 2 cores)
@@ -140,8 +143,8 @@ def run(args) -> dict[str, Any]:
         for kind in args.backups:
             t0 = time.perf_counter()
             pol = train_backup(scenario, kind, sdir / f"bc-{kind}", args.seed)
-            cert_path = verify_backup(scenario, pol, sdir / f"cert-{kind}.json", args.steps,
-                                      args.time_limit)  # fmt: skip
+            cert_path = verify_backup(scenario, pol, sdir / f"cert-{kind}.json",
+                                      STEPS.get(name, args.steps), args.time_limit)  # fmt: skip
             cert = load_certificate(cert_path)
             backup = load_policies(cert)
             own = run_episodes(scenario, load_policy_set(pol, scenario.system), args.episodes,

@@ -95,7 +95,7 @@ def make_shielded_env(
     :param mode: ``"flag"`` or ``"shield"``.
     :param backup: the certified policies (default: the certificate's files,
         :func:`shield.certificate.load_policies`).
-    :param horizon: steps ahead to certify (default: all the certificate's).
+    :param horizon: steps ahead to certify (default 1; at most the certificate's steps).
     :param intervention_penalty: subtracted from an overridden agent's reward.
     :param env_kwargs: more :func:`rebar_env.parallel_env` options.
     :raises ValueError: bad mode, or a certificate of another system.
@@ -208,7 +208,7 @@ def run_episodes(
         checked against the scenario); ``None``: the plain environment.
     :param mode: with a certificate, ``"flag"`` (actions pass through) or ``"shield"``.
     :param backup: the certified policies (default: the certificate's files).
-    :param horizon: steps ahead the shield certifies (default: all the certificate's).
+    :param horizon: steps ahead the shield certifies (default 1).
     :param expert: if given, the imitation error of the policy's actions against it.
     :param progress: show a tqdm bar (on stderr).
     :param desc: the bar's label.

@@ -90,7 +90,9 @@ class ShieldWrapper(BaseParallelWrapper):
     :param backup: the verified policies, one :class:`ReLUNetwork` per agent; by default loaded
         from the paths recorded in the certificate (:func:`shield.certificate.load_policies`).
         Their hashes must match the certificate.
-    :param horizon: steps ahead to certify (``1..`` the certificate's steps; default: all).
+    :param horizon: ``tau``, the steps ahead to certify (``1..`` the certificate's steps;
+        default 1): the check of the current state and the acceptance of a proposal use the
+        RBPOAs of steps ``1..tau`` (a larger ``tau`` certifies further ahead and fewer states).
     :param intervention_penalty: subtracted from an agent's reward on steps it was overridden.
     :param backend: online check backend, ``"exact"`` or ``"highs"``.
     :param assume_in_domain: passed to the online check (trust that the true state is in X).
@@ -138,7 +140,7 @@ class ShieldWrapper(BaseParallelWrapper):
             raise InputError("certificate", f"incomplete, pairs {missing[:5]} are not verified")
         self.checker = OnlineChecker.from_certificate(cert)
         n_steps = self.checker.n_steps
-        self.horizon = n_steps if horizon is None else int(horizon)
+        self.horizon = 1 if horizon is None else int(horizon)
         if not 1 <= self.horizon <= n_steps:
             raise InputError("horizon", f"the certificate covers 1..{n_steps} steps, got {horizon}")
         self.backup = list(backup) if backup is not None else load_policies(cert)

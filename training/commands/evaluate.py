@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the ones it records",
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per run (default 100)")
-    parser.add_argument("--horizon", type=int, default=None, help="steps ahead (default: all)")
+    parser.add_argument("--horizon", type=int, default=None, help="steps ahead, tau (default 1)")
     parser.add_argument("--out", required=True, help="write both runs' metrics as JSON here")
     parser.add_argument("--plot", default=None, help="write a side-by-side bar plot (PNG) here")
 

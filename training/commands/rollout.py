@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: flag)",
     )
     parser.add_argument(
-        "--horizon", type=int, default=None, help="with --shield: steps ahead (default: all)"
+        "--horizon", type=int, default=None, help="with --shield: steps ahead, tau (default 1)"
     )
 
 
