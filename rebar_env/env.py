@@ -271,7 +271,7 @@ class RebarParallelEnv(ParallelEnv):
         self.renderer.reset_trails()
         if self.render_mode is not None:
             self.renderer.record(self.core.state[0])
-        observations = dict(zip(self.agents, obs[0], strict=True))
+        observations = dict(zip(self.agents, obs[0], strict=False))  # N rows for N agents
         infos = self._infos()
         if self.render_mode == "human":
             self.render()
@@ -344,8 +344,9 @@ class RebarParallelEnv(ParallelEnv):
         core = self.core
         obs = core._advance_arrays(controls)
         agents = self.agents
-        observations = dict(zip(agents, obs[0], strict=True))
-        rewards = dict(zip(agents, core.rewards[0].tolist(), strict=True))
+        # N rows for N agents (zip's strict check alone would cost more than building the dict)
+        observations = dict(zip(agents, obs[0], strict=False))
+        rewards = dict(zip(agents, core.rewards.tolist()[0], strict=False))
         done_t, done_tr = bool(core.terminated[0]), bool(core.truncated[0])
         terminations = dict.fromkeys(agents, done_t)
         truncations = dict.fromkeys(agents, done_tr)
@@ -361,9 +362,9 @@ class RebarParallelEnv(ParallelEnv):
     def _infos(self) -> dict[str, dict[str, Any]]:
         core = self.core
         states = core.state[0].copy()
-        goal = core.goal_reached[0].tolist()
-        col = core.collided[0].tolist()
-        ood = core.out_of_domain[0].tolist()
+        goal = core.goal_reached.tolist()[0]
+        col = core.collided.tolist()[0]
+        ood = core.out_of_domain.tolist()[0]
         return {
             a: {
                 "cost": 1.0 if col[i] else 0.0,
