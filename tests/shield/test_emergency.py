@@ -163,7 +163,92 @@ def test_tau_step_acceptance_follows_the_tau_step_certificate(bad_backup, tau):
         accepted = sh[0]["event"] is None and not any(s["shield_intervened"] for s in sh)
         if clear:
             assert accepted, (k, center)
-        elif accepted:  # accepted without being clear: only if no agent was on backup and the
+        elif accepted:
             pytest.fail(f"case {k}: accepted a proposal whose box meets a set: {center}")
+        if accepted and not env.unwrapped.pair_collisions.any():
+            # the guarantee itself: the backup now keeps the pair apart for tau steps
+            follow = rebar_env.parallel_env("rvo-pair-si")
+            follow.reset(seed=k, options={"initial_state": env.unwrapped.true_state})
+            for _ in range(tau):
+                follow.step({"agent_0": np.array([1.0, 0.0]), "agent_1": np.array([0.0, 1.0])})
+                assert not follow.pair_collisions.any(), (k, tau)
         outcomes[clear] += 1
     assert min(outcomes.values()) > 20  # both answers are exercised
+
+
+def _constant_certificate(folder, scenario, u0, u1, steps: int = 1):
+    """The exact certificate of two constant policies (an LP per direction)."""
+    system = scenario.system
+    nets = [constant_net(u0), constant_net(u1)]
+    paths = [save_network(n, folder / f"agent_{a}.npz") for a, n in enumerate(nets)]
+    D = unit_directions(16)
+    res = verify_pair(system, nets, 0, 1, D, steps=steps)
+    return write_certificate(folder / "cert.json",
+                             build_certificate(system, nets, paths, D, [res], steps=steps))
+
+
+def test_no_safe_action_only_when_none_exists_and_next_step_safe_is_safe(tmp_path):
+    """Close encounters with a collision box wider than the agents can escape in one step
+    (radius 1.6: the predicted boxes, each +-0.5 wide, need 2.6 apart, the controls give at most
+    2), random states around it, random proposals, a backup that drives them together: a
+    ``no_safe_action`` step has no joint action on a grid over U that keeps the predicted boxes
+    out of the collision set; a ``next_step_safe`` step's applied action does, and the true next
+    state does not collide."""
+    scenario = rebar_env.make_scenario("rvo-pair-si", collision=1.6)
+    cert = _constant_certificate(tmp_path, scenario, [1.0, 0.0], [-1.0, 0.0])
+    env = ShieldWrapper(rebar_env.parallel_env(scenario), cert, mode="shield")
+    search = env._emergency
+    grid = np.linspace(-1.0, 1.0, 5)
+    joint = np.array([[[a, b], [c, d]] for a, b, c, d in itertools.product(grid, repeat=4)])
+    rng = np.random.default_rng(8)
+    seen = {"next_step_safe": 0, "no_safe_action": 0}
+    for k in range(150):
+        p0 = rng.uniform(3.0, 7.0, 2)
+        x0 = _start(*p0, *(p0 + rng.uniform(-1.5, 1.5, 2)))
+        env.reset(seed=k, options={"initial_state": x0})
+        y = env.unwrapped.measurement[0].copy()
+        u = rng.uniform(-1.0, 1.0, (2, 2))
+        _, _, _, _, infos = env.step({"agent_0": u[0], "agent_1": u[1]})
+        event = infos["agent_0"]["shield"]["event"]
+        applied = np.array([infos[a]["shield"]["applied_action"] for a in ("agent_0", "agent_1")])
+        if event == "no_safe_action":
+            best_on_grid = max(np.min(search.margins(y, w)) for w in joint)
+            assert best_on_grid <= 1e-9, (k, best_on_grid)
+        elif event == "next_step_safe":
+            assert np.min(search.margins(y, applied)) > 0
+            assert not env.unwrapped.pair_collisions.any()
+        if event in seen:
+            seen[event] += 1
+    assert min(seen.values()) > 5, seen  # both kinds of step are exercised
+
+
+def test_known_domain_is_never_wrong():
+    """Whenever the shield takes the true state to be in X (it reports no ``outside_domain``),
+    it is: a random learner on the double integrator, which keeps pushing agents out of X."""
+    from shield.certificate import load_certificate
+    from training.episodes import episode_seeds
+
+    scenario = rebar_env.make_scenario("rvo-pair-di")
+    nets = [constant_net([0.0, 0.0]), constant_net([0.0, 0.0])]  # a backup that holds still
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = [save_network(n, Path(tmp) / f"a{k}.npz") for k, n in enumerate(nets)]
+        D = unit_directions(8)
+        res = verify_pair(scenario.system, nets, 0, 1, D)
+        cert = load_certificate(write_certificate(
+            Path(tmp) / "c.json", build_certificate(scenario.system, nets, paths, D, [res])))
+        env = ShieldWrapper(rebar_env.parallel_env(scenario), cert, mode="shield")
+        learner = RandomPolicy(scenario)
+        known = 0
+        for s in episode_seeds(5, 40):
+            learner.reset(s)
+            obs, infos = env.reset(seed=s)
+            while env.agents:
+                u = learner(np.stack([obs[a] for a in env.possible_agents])[None])[0]
+                obs, _, _, _, infos = env.step(dict(zip(env.possible_agents, u, strict=True)))
+                if not env.outside_domain:
+                    known += 1
+                    assert not any(infos[a]["out_of_domain"] for a in env.possible_agents)
+        assert known > 60
