@@ -8,7 +8,8 @@ Two rooms and the contract between them:
   PettingZoo wrapper that flags or overrides actions (:class:`ShieldWrapper`);
 * :mod:`shield.certificate` -- the typed, versioned file one writes and the other reads.
 
-Shared by both: :mod:`shield.network` (policy files), :mod:`shield.highs` (a silent HiGHS),
+Shared by both: :mod:`shield.relu` (the ReLU network), :mod:`shield.network` (policy files,
+``.npz`` or ``.onnx`` through :mod:`shield.onnx`), :mod:`shield.highs` (a silent HiGHS),
 :mod:`shield.errors` and :mod:`shield.plot` (figures). The names below are imported on first use,
 so ``import shield`` is cheap and importing one room does not load the other.
 """
