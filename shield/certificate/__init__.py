@@ -75,6 +75,7 @@ from shield.certificate.rbpoa import (
     polygon_from_offsets,
     step_verified_safe,
 )
+from shield.certificate.witness import Witness, audit_witnesses, is_member
 
 __all__ = [
     "CELL_MARGIN_RULE",
@@ -89,6 +90,9 @@ __all__ = [
     "STATUS_TIME_LIMIT",
     "VERSION",
     "Certificate",
+    "Witness",
+    "audit_witnesses",
+    "is_member",
     "PairEntry",
     "PairSets",
     "PolicyRecord",

@@ -15,6 +15,7 @@ from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.certificate.rbpoa import STATUSES, polygon_from_offsets, step_verified_safe
 from shield.certificate.schema import field_error, finite_matrix, is_number, need_field
+from shield.certificate.witness import Witness
 
 __all__ = ["PairEntry", "PairSets", "PolicyRecord", "StepEntry", "StepProfile"]
 
@@ -34,6 +35,7 @@ class StepProfile:
     :param seconds_wall_milp: wall time of all directions (less than their sum with workers).
     :param members_min: ``method="cells"``: per direction, the smallest ``c . Δ`` of a true
         member found (the exact minimum lies between the offset and it); ``None`` otherwise.
+    :param seconds_witnesses: seconds to check (and move into the target) the witnesses.
     """
 
     binaries: int = 0
@@ -45,6 +47,7 @@ class StepProfile:
     nodes: tuple[int, ...] = ()
     seconds_wall_milp: float = 0.0
     members_min: tuple[float | None, ...] | None = None
+    seconds_witnesses: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (``members_min`` only when present)."""
@@ -57,6 +60,7 @@ class StepProfile:
             "seconds_milp": [float(t) for t in self.seconds_milp],
             "nodes": [int(n) for n in self.nodes],
             "seconds_wall_milp": float(self.seconds_wall_milp),
+            "seconds_witnesses": float(self.seconds_witnesses),
         }
         if self.members_min is not None:
             out["members_min"] = [None if v is None else float(v) for v in self.members_min]
@@ -102,6 +106,10 @@ class StepEntry:
     :param status: per direction, one of :data:`STATUSES`.
     :param verified_safe: the RBPOA lies inside the collision set.
     :param profile: how it was computed (optional).
+    :param witnesses: per direction, a true member of the set (:class:`~shield.certificate.
+        witness.Witness`) or ``None``; ``None`` as a whole when the certificate records none.
+        An offset above its witness's value is a contradiction (refused on load); whether each
+        witness is a member is checked with the policies (:func:`shield.certificate.audit`).
     """
 
     directions: NDArray[np.float64]
@@ -110,6 +118,7 @@ class StepEntry:
     status: tuple[str, ...]
     verified_safe: bool
     profile: StepProfile | None = None
+    witnesses: tuple[Witness | None, ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "directions", np.asarray(self.directions, dtype=np.float64))
@@ -119,6 +128,8 @@ class StepEntry:
         object.__setattr__(self, "status", tuple(str(s) for s in self.status))
         object.__setattr__(self, "empty", bool(self.empty))
         object.__setattr__(self, "verified_safe", bool(self.verified_safe))
+        if self.witnesses is not None:
+            object.__setattr__(self, "witnesses", tuple(self.witnesses))
 
     @cached_property
     def polygon(self) -> Polygon | None:
@@ -136,10 +147,21 @@ class StepEntry:
         }
         if self.profile is not None:
             out["profile"] = self.profile.to_dict()
+        if self.witnesses is not None:
+            out["witnesses"] = [None if w is None else w.to_dict() for w in self.witnesses]
         return out
 
+    def gaps(self) -> list[float | None]:
+        """Per direction, ``witness.value - offset``: how far the offset may lie below the exact
+        minimum (``None`` without an offset or a witness)."""
+        ws = self.witnesses or (None,) * len(self.offsets)
+        return [None if w is None or o is None else w.value - o
+                for w, o in zip(ws, self.offsets, strict=True)]  # fmt: skip
+
     @classmethod
-    def from_dict(cls, step: Any, where: str, collision: Polygon) -> StepEntry:
+    def from_dict(
+        cls, step: Any, where: str, collision: Polygon, system: MultiAgentSystem | None = None
+    ) -> StepEntry:
         """Parse and validate the JSON form of a step (``where`` prefixes the field names)."""
         D = finite_matrix(need_field(step, "directions", where, list), f"{where}directions", 2)
         offsets = need_field(step, "offsets", where, list)
@@ -164,9 +186,29 @@ class StepEntry:
         if safe != step_verified_safe(collision, D, offsets, empty):
             raise field_error(f"field {where}verified_safe disagrees with the polygon containment")
         profile = step.get("profile")
+        witnesses = None
+        raw = step.get("witnesses")
+        if raw is not None:
+            if not isinstance(raw, list) or len(raw) != len(D) or system is None:
+                raise field_error(f"field {where}witnesses needs {len(D)} entries (or null)")
+            witnesses = tuple(
+                None if w is None else Witness.from_dict(w, f"{where}witnesses[{k}]", system)
+                for k, w in enumerate(raw)
+            )
+            for k, (w, o) in enumerate(zip(witnesses, offsets, strict=True)):
+                if w is None:
+                    continue
+                if empty:
+                    raise field_error(f"field {where}witnesses[{k}]: a member of an empty set")
+                if o is not None and o > w.value:
+                    raise field_error(
+                        f"field {where}offsets[{k}] = {o} is above its witness's value "
+                        f"{w.value}: the set has a member beyond its bound"
+                    )
         return cls(
             D, tuple(offsets), empty, tuple(status), safe,
             None if profile is None else StepProfile.from_dict(profile, f"{where}profile"),
+            witnesses,
         )  # fmt: skip
 
 
@@ -229,7 +271,7 @@ class PairEntry:
         if not step_list:
             raise field_error(f"field {where}steps is empty")
         steps = tuple(
-            StepEntry.from_dict(st, f"{where}steps[{s}].", system.collision)
+            StepEntry.from_dict(st, f"{where}steps[{s}].", system.collision, system)
             for s, st in enumerate(step_list)
         )
         if safe != steps[0].verified_safe:

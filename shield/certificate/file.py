@@ -19,6 +19,7 @@ from rebar_env.system import MultiAgentSystem
 from shield.certificate.entries import PairEntry, PairSets, PolicyRecord
 from shield.certificate.rbpoa import MARGIN_RULE
 from shield.certificate.schema import field_error, finite_matrix, need_field
+from shield.certificate.witness import audit_witnesses
 from shield.errors import InputError
 from shield.network import ReLUNetwork, load_network
 
@@ -336,10 +337,12 @@ def strip_timings(cert: Certificate | Mapping[str, Any]) -> dict[str, Any]:
 
 
 def check_policies(cert: Certificate, networks: Sequence[ReLUNetwork]) -> None:
-    """Refuse policies that are not the ones the certificate was computed for.
+    """Refuse policies that are not the ones the certificate was computed for, then check every
+    witness of the certificate with them (:func:`shield.certificate.witness.audit_witnesses`).
 
     :raises InputError: field ``policies``: wrong number of policies, or a hash mismatch (naming
         the agent and file).
+    :raises ValueError: a witness that is not a member of its set.
     """
     if len(networks) != cert.system.n_agents:
         raise InputError(
@@ -354,6 +357,7 @@ def check_policies(cert: Certificate, networks: Sequence[ReLUNetwork]) -> None:
                 f"agent {a} ({net.source}) has sha256 {got[:12]}..., but the certificate was "
                 f"computed for {want[:12]}...; re-run `rebar verify`",
             )
+    audit_witnesses(cert, networks)
 
 
 def load_policies(

@@ -72,6 +72,8 @@ class CellSearchResult:
     :param seconds: wall time.
     :param stopped_by: ``"gap"`` (every offset within ``gap`` of a member), ``"time_limit"``,
         ``"min_width"`` (the deciding cells are tiny) or ``"rounds"``.
+    :param members: per direction, the best member found as ``(state, error)`` (``(N, nx)``
+        each; ``None``: none found).
     """
 
     offsets: NDArray[np.float64]
@@ -82,6 +84,7 @@ class CellSearchResult:
     rounds: int
     seconds: float
     stopped_by: str
+    members: tuple[tuple[NDArray[np.float64], NDArray[np.float64]] | None, ...] = ()
 
 
 class _PairNodes:
@@ -317,7 +320,9 @@ def cell_offsets(
     report(len(D))
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
+    best = tuple(None if st is None else (st, er) for st, er in zip(members.s, members.e,
+                                                                       strict=True))  # fmt: skip
     return CellSearchResult(
         offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
-        rounds, time.perf_counter() - t0, stopped_by,
+        rounds, time.perf_counter() - t0, stopped_by, best,
     )  # fmt: skip

@@ -62,6 +62,7 @@ from shield.verify.options import (
 from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
 from shield.verify.search import solve_directions
 from shield.verify.uncertainty import full_region
+from shield.verify.witnesses import member_witness, step_witnesses
 
 __all__ = ["PairResult", "StepResult", "VerificationError", "verify_pair", "verify_system"]
 
@@ -69,7 +70,7 @@ __all__ = ["PairResult", "StepResult", "VerificationError", "verify_pair", "veri
 class StepResult:
     """The RBPOA of one step as the verifier found it (step 0 = one-step backprojection of the
     collision set): the certificate's :class:`~shield.certificate.StepEntry` (:meth:`entry`) plus
-    what is not written to certificates (the witnesses).
+    the witnesses.
 
     :param directions: ``(K, 2)`` directions ``c_k``.
     :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
@@ -81,10 +82,9 @@ class StepResult:
         relaxation bound, not a MILP optimum).
     :param verified_safe: the RBPOA lies inside the collision set.
     :param profile: sizes, timings and node counts (:class:`~shield.certificate.StepProfile`).
-    :param witnesses: per direction, the best state found ``(s, [y, ...])``: a true joint state
-        ``s`` (shape ``(N, 4)``) and its measurement(s) that reach the target, i.e. a worst case
-        for that facet (``y = clip(s + e, X)`` with ``e = y - s``); ``None`` if none was found.
-        Not written to certificates.
+    :param witnesses: per direction, the best true member of the set found
+        (:class:`shield.certificate.Witness`: a true joint state, the measurement(s) the
+        policies see, its ``c . Δ``), checked with the real policies; ``None`` if none was found.
     """
 
     directions: NDArray[np.float64]
@@ -105,9 +105,10 @@ class StepResult:
         return polygon_from_offsets(self.directions, self.offsets)
 
     def entry(self) -> StepEntry:
-        """The certificate's step entry."""
+        """The certificate's step entry (witnesses included)."""
+        witnesses = tuple(self.witnesses) if len(self.witnesses) == len(self.offsets) else None
         return StepEntry(self.directions, tuple(self.offsets), self.empty, tuple(self.status),
-                         self.verified_safe, self.profile)  # fmt: skip
+                         self.verified_safe, self.profile, witnesses)  # fmt: skip
 
 
 @dataclass
@@ -203,7 +204,6 @@ def _solve_step(
     status: list[str] = []
     seconds: list[float] = []
     nodes: list[int] = []
-    witnesses: list = []
     for k in range(len(D)):
         o = outcomes.get(k)
         if empty or o is None:
@@ -211,7 +211,6 @@ def _solve_step(
             status.append(STATUS_INFEASIBLE)
             seconds.append(0.0 if o is None else o.seconds)
             nodes.append(0 if o is None else o.nodes)
-            witnesses.append(None)
             if o is None and progress is not None:
                 progress(1)
             continue
@@ -224,11 +223,16 @@ def _solve_step(
         status.append(o.status)
         seconds.append(o.seconds)
         nodes.append(o.nodes)
-        witnesses.append(o.witness)
+    witnesses: list = [None] * len(D)
+    if not empty:
+        points = [o.solution for o in outcomes.values() if o.solution is not None]
+        witnesses = step_witnesses(system, networks, i, j, D, target, bounds, region, points,
+                                   next_state_in_domain=next_state_in_domain)  # fmt: skip
+    t3 = time.perf_counter()
     profile = StepProfile(
         binaries=n_bin, binaries_interval=n_interval, obbt_lps=obbt_lps, seconds_build=0.0,
         seconds_obbt=t1 - t0, seconds_milp=tuple(seconds), nodes=tuple(nodes),
-        seconds_wall_milp=t2 - t1,
+        seconds_wall_milp=t2 - t1, seconds_witnesses=t3 - t2,
     )  # fmt: skip
     return StepResult(
         directions=D.copy(),
@@ -259,11 +263,15 @@ def _solve_step_cells(
         return _empty_step(D, nodes=(0,) * K, **timing)
     offsets: list[float | None] = [float(b - offset_margin(b)) for b in res.offsets]
     members = tuple(float(v) if np.isfinite(v) else None for v in res.members_min)
+    witnesses = [
+        None if m is None else member_witness(system, networks, i, j, D[k], m[0], m[1], target)
+        for k, m in enumerate(res.members or (None,) * K)
+    ]
     return StepResult(
         directions=D.copy(), offsets=offsets, empty=False, status=[STATUS_CELL_BOUND] * K,
         verified_safe=step_verified_safe(system.collision, D, offsets, False),
         profile=StepProfile(nodes=(res.pairs,) * K, members_min=members, **timing),
-        witnesses=[None] * K,
+        witnesses=witnesses,
     )  # fmt: skip
 
 

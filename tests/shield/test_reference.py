@@ -77,7 +77,8 @@ def falsify(system, nets, D, offsets, rng, n, *, next_state_in_domain, witnesses
     """Sample states + noise, step with numpy AND torch policies; count hits and violations.
 
     Per batch: 10% uniform in X, 70% with the relative position near the target, 20% (when
-    witnesses are given) within 0.05 of a verifier witness ``(s*, y*)`` with noise near
+    witnesses are given) within 0.05 of a verifier witness (state ``s*``, measurement ``y*``) with
+    noise near
     ``e* = y* - s*`` (clipped to the eps box): the worst cases of each facet, where a wrong
     offset is most likely to show. Every sample is a legal state of the system with a legal noise
     draw; ``y = clip(s + e, X)`` exactly as the environment measures.
@@ -95,8 +96,8 @@ def falsify(system, nets, D, offsets, rng, n, *, next_state_in_domain, witnesses
         if wit:
             m = batch // 5
             pick = rng.integers(len(wit), size=m)
-            s_star = np.stack([wit[k][0] for k in pick])
-            e_star = np.stack([wit[k][1][0] - wit[k][0] for k in pick])
+            s_star = np.stack([wit[k].state for k in pick])
+            e_star = np.stack([wit[k].measurements[0] - wit[k].state for k in pick])
             s[:m] = system.clip_state(s_star + rng.uniform(-0.05, 0.05, size=s_star.shape))
             e[:m] = np.clip(e_star + rng.uniform(-0.05, 0.05, size=s_star.shape),
                              -system.eps, system.eps)

@@ -182,8 +182,8 @@ def run(args: argparse.Namespace) -> int:
         print(note, file=sys.stderr)
     cert = report.certificate
     source = {o.agents: o.source for o in report.outcomes}
-    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9}  {'status':<19} "
-          f"{'from':<9} verdict")  # fmt: skip
+    print(f"{'pair':>8} {'seconds':>8} {'binaries':>9} {'area':>9} {'max gap':>9}  "
+          f"{'status':<19} {'from':<9} verdict")  # fmt: skip
     for entry in cert.entries:
         st = entry.steps[0]
         poly = st.polygon
@@ -191,7 +191,9 @@ def run(args: argparse.Namespace) -> int:
         status = status_summary(list(st.status), st.empty)
         verdict = "SAFE" if entry.verified_safe else "not verified"
         binaries = "" if st.profile is None else st.profile.binaries
-        print(f"{str(entry.agents):>8} {entry.seconds:8.1f} {binaries:>9} {area:>9}  "
+        gaps = [g for g in st.gaps() if g is not None]
+        gap = "-" if not gaps else f"{max(gaps):.1e}"
+        print(f"{str(entry.agents):>8} {entry.seconds:8.1f} {binaries:>9} {area:>9} {gap:>9}  "
               f"{status:<19} {source.get(entry.agents, '?'):<9} {verdict}")  # fmt: skip
         for k, later in enumerate(entry.steps[1:], start=2):
             p = later.polygon
@@ -203,6 +205,11 @@ def run(args: argparse.Namespace) -> int:
               "--time-limit; their offsets are dual bounds (sound, looser). For policies that "
               "mostly look at their own agent, --method cells may be tighter in less time "
               "(docs/verify.md)")  # fmt: skip
+    missing = sum(w is None for e in cert.entries for step in e.steps if not step.empty
+                  for w in (step.witnesses or (None,) * len(step.offsets)))  # fmt: skip
+    print("max gap: the largest (witness value - offset) of the first step: how far an offset "
+          "may lie below the exact minimum (a witness is a true member of the set, checked with "
+          f"the policies){'' if not missing else f'; {missing} direction(s) without a witness'}")
     if "implied" in statuses:
         print(f"directions: {statuses.count('implied')} of {len(statuses)} implied by their two "
               "neighbours' offsets, without a MILP (at most 1e-4 below the optimum)")  # fmt: skip
