@@ -10,7 +10,9 @@ number in it, the median of each tree and the median of the per-pair ratios this
     python benchmarks/bench_vs.py --baseline e4bb68b --rounds 3 -- bench_env.py --repeats 3
     python benchmarks/bench_vs.py --baseline HEAD~1 --keys steps_per_s -- bench_online.py
 
-The benchmark script must exist in both trees and accept ``--json PATH``; ``../shared`` (the
+The benchmark script must exist in both trees and accept ``--json PATH`` (with ``--this-script``,
+this tree's script runs in both, in each tree's folder: for scripts that time a command of the
+tree they run in, such as ``bench_verify_cli.py``); ``../shared`` (the
 reference material beside the checkout) is linked beside the extracted tree too. ``--keys`` keeps
 only the figures whose path contains one of the given words. Timings of the verifier mean seconds
 (lower is better); rates mean per second (higher is better): the ratio is always this/baseline.
@@ -61,10 +63,13 @@ def numbers(data: Any, prefix: str = "") -> dict[str, float]:
     return out
 
 
-def run_once(tree: Path, script: str, args: list[str], out: Path) -> dict[str, float]:
-    """One run of ``script`` in ``tree``; its JSON figures."""
+def run_once(
+    tree: Path, script: str, args: list[str], out: Path, script_tree: Path | None = None
+) -> dict[str, float]:
+    """One run of ``script`` (of ``script_tree``, default ``tree``) in ``tree``; its figures."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, str(tree / "benchmarks" / script), *args, "--json", str(out)]
+    src = (script_tree or tree) / "benchmarks" / script
+    cmd = [sys.executable, str(src), *args, "--json", str(out)]
     subprocess.run(cmd, cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
     return numbers(json.loads(out.read_text()))
 
@@ -75,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3, help="runs of each tree, alternating")
     p.add_argument("--keys", default=None, help="comma list: keep figures whose path has one")
     p.add_argument("--json", default=None, help="write the medians and ratios here")
+    p.add_argument("--this-script", action="store_true",
+                   help="run this tree's script in both trees (each in its own folder)")
     p.add_argument("script", help="the benchmark script in benchmarks/, e.g. bench_env.py")
     p.add_argument("args", nargs=argparse.REMAINDER, help="its arguments (after --)")
     a = p.parse_args(argv)
@@ -86,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(a.rounds):
             for name in ("this", "baseline"):
                 out = Path(tmp) / f"{name}-{r}.json"
-                runs[name].append(run_once(trees[name], a.script, args, out))
+                src = ROOT if a.this_script else None
+                runs[name].append(run_once(trees[name], a.script, args, out, src))
                 print(f"round {r + 1}/{a.rounds}: {name} done", file=sys.stderr)
     common = sorted(set.intersection(*(set(d) for d in runs["this"] + runs["baseline"])))
     if keys is not None:

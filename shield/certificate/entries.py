@@ -36,6 +36,7 @@ class StepProfile:
     :param members_min: ``method="cells"``: per direction, the smallest ``c . Δ`` of a true
         member found (the exact minimum lies between the offset and it); ``None`` otherwise.
     :param seconds_witnesses: seconds to check (and move into the target) the witnesses.
+    :param processes: how many processes solved the step's MILPs (``0``: none, or not recorded).
     """
 
     binaries: int = 0
@@ -48,6 +49,7 @@ class StepProfile:
     seconds_wall_milp: float = 0.0
     members_min: tuple[float | None, ...] | None = None
     seconds_witnesses: float = 0.0
+    processes: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (``members_min`` only when present)."""
@@ -61,6 +63,7 @@ class StepProfile:
             "nodes": [int(n) for n in self.nodes],
             "seconds_wall_milp": float(self.seconds_wall_milp),
             "seconds_witnesses": float(self.seconds_witnesses),
+            "processes": int(self.processes),
         }
         if self.members_min is not None:
             out["members_min"] = [None if v is None else float(v) for v in self.members_min]
@@ -85,7 +88,7 @@ class StepProfile:
                         None if value is None
                         else tuple(None if v is None else float(v) for v in value)
                     )  # fmt: skip
-                elif f.name in ("binaries", "binaries_interval", "obbt_lps"):
+                elif f.name in ("binaries", "binaries_interval", "obbt_lps", "processes"):
                     kwargs[f.name] = int(value)
                 else:
                     kwargs[f.name] = float(value)

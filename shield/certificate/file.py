@@ -326,7 +326,9 @@ def open_certificate(
 def strip_timings(cert: Certificate | Mapping[str, Any]) -> dict[str, Any]:
     """A certificate's JSON form without the fields that differ between identical runs:
     ``created``, each pair's ``seconds`` and each step's ``profile`` (timings, node counts).
-    Two runs of the same verification (any backend, any worker count) give equal results."""
+    Two runs of the same verification in one process (``backend="serial"``, or Ray's one pair per
+    task) give equal results; on several worker processes the MILPs start from other points, so
+    offsets agree to :data:`shield.verify.search.IMPLIED_TOL` and witnesses may differ."""
     data = cert.to_dict() if isinstance(cert, Certificate) else json.loads(json.dumps(cert))
     data.pop("created", None)
     for pair in data.get("pairs", []):

@@ -5,28 +5,29 @@ each solved by :func:`shield.verify.rebar.verify_pair` (a pure function), "in pa
 :func:`verify_pairs` is that loop, with three backends:
 
 * ``"serial"`` -- in this process;
-* ``"process"`` -- a pool of ``spawn``-ed worker processes, one HiGHS model at a time per process
-  (HiGHS's thread scheduler is process-global and neither HiGHS nor torch survive ``fork``
-  well). Workers ignore SIGINT (the parent decides and terminates them) and stop before their
-  next pair when their parent has died;
-* ``"ray"`` -- the same pair task on a Ray cluster, local or ``address=...``.
+* ``"process"`` -- ``spawn``-ed worker processes fed by :mod:`shield.verify.scheduler`, one job
+  at a time: the bounds of a step or the MILP of one direction, of whichever pair in flight has
+  one ready, so a single pair uses every worker and many pairs keep every worker busy to the
+  end (HiGHS's thread scheduler is process-global and neither HiGHS nor torch survive ``fork``
+  well). Workers ignore SIGINT (the parent decides and terminates them) and exit when their
+  parent has died; a dead worker's job is given to another;
+* ``"ray"`` -- one task per pair (the pair in one process) on a Ray cluster, local or
+  ``address=...``.
 
-The result is the same whichever backend runs it: pairs are returned in
-:attr:`~rebar_env.system.MultiAgentSystem.pairs` order whatever order they finish in, and only
-the timing fields differ between runs (:func:`shield.certificate.strip_timings`).
+Pairs are returned in :attr:`~rebar_env.system.MultiAgentSystem.pairs` order whatever order they
+finish in. In one process (``"serial"``, and each Ray task) a run gives the same certificate bits
+every time, timings aside (:func:`shield.certificate.strip_timings`); on several worker processes
+the MILPs start from points other workers found, so the offsets (sound dual bounds either way)
+agree to :data:`shield.verify.search.IMPLIED_TOL` and the witnesses may differ.
 """
 
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import os
-import pickle
-import queue
-import signal
-import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -39,15 +40,14 @@ from shield.network import ReLUNetwork
 from shield.verify.cache import verifier_source_hash
 from shield.verify.inputs import check_directions, check_networks, check_pairs, check_whole
 from shield.verify.options import VerifyOptions
-from shield.verify.rebar import verify_pair
+from shield.verify.rebar import pair_job, verify_pair
+from shield.verify.scheduler import PairJob, ScheduleStats, drive_here, run_pair_jobs
 
-__all__ = ["BACKENDS", "Backend", "default_workers", "verify_pairs"]
+__all__ = ["BACKENDS", "Backend", "ScheduleStats", "default_workers", "verify_pairs"]
 
 Backend = Literal["serial", "process", "ray"]
 BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
 """The pair schedulers: in this process, a ``spawn`` process pool, a Ray cluster."""
-
-_POLL_SECONDS = 0.2
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,7 @@ class _Context:
     directions: NDArray[np.float64]
     options: VerifyOptions
     source_hash: str = ""
+    workers: int = 1
 
 
 def _solve(
@@ -77,37 +78,6 @@ def _solve(
     return res.entry()
 
 
-def _worker_main(ctx: _Context, tasks: Any, results: Any, milp_progress: bool) -> None:
-    """A pool worker: pairs from ``tasks`` until ``None``; messages to ``results``.
-
-    Messages: ``("start", pair, pid)``, ``("milp", n)``, ``("done", pair, entry)`` and
-    ``("error", pair, pid, exception, traceback)``. SIGINT is ignored: the parent decides (and
-    terminates the workers); a worker whose parent died stops before its next pair.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pid, parent = os.getpid(), os.getppid()
-    report = (lambda n: results.put(("milp", int(n)))) if milp_progress else None
-    while True:
-        if os.getppid() != parent:  # the parent was killed: nobody will read the result
-            return
-        item = tasks.get()
-        if item is None:
-            return
-        i, j = item
-        results.put(("start", (i, j), pid))
-        try:
-            entry = _solve(ctx, i, j, report)
-        except Exception as err:  # sent to the parent, which re-raises it
-            tb = traceback.format_exc()
-            try:
-                pickle.dumps(err)
-            except Exception:
-                err = RuntimeError(f"{type(err).__name__}: {err}")
-            results.put(("error", (i, j), pid, err, tb))
-            return
-        results.put(("done", (i, j), entry))
-
-
 def _ray_task(ctx: _Context, i: int, j: int) -> PairEntry:
     """The Ray pair task (same work as a pool worker's)."""
     return _solve(ctx, i, j, None)
@@ -124,77 +94,23 @@ def default_workers() -> int:
 OnDone = Callable[[tuple[int, int], PairEntry], Any]
 
 
+def _pair_job(ctx: _Context, i: int, j: int, progress: Callable[[int], Any] | None) -> PairJob:
+    return pair_job(ctx.system, ctx.networks, i, j, ctx.directions, progress=progress,
+                    seeds=ctx.workers, **ctx.options.verify_kwargs())  # fmt: skip
+
+
 def _run_serial(ctx: _Context, todo: list, on_done: OnDone, on_milp: Callable | None) -> None:
     for i, j in todo:
-        on_done((i, j), _solve(ctx, i, j, on_milp))
+        on_done((i, j), drive_here(_pair_job(ctx, i, j, on_milp)).entry())
 
 
 def _run_processes(
-    ctx: _Context, todo: list, workers: int, on_done: OnDone, on_milp: Callable | None
-) -> None:
-    mp = multiprocessing.get_context("spawn")
-    tasks, results = mp.Queue(), mp.Queue()
-    n = min(workers, len(todo))
-    for pair in todo:
-        tasks.put(pair)
-    for _ in range(n):
-        tasks.put(None)
-    procs = [
-        mp.Process(
-            target=_worker_main,
-            args=(ctx, tasks, results, on_milp is not None),
-            name=f"rebar-pair-worker-{k}",
-            daemon=True,
-        )  # fmt: skip
-        for k in range(n)
-    ]
-    for p in procs:
-        p.start()
-    remaining = set(todo)
-    running: dict[int, tuple[int, int]] = {}
-    idle_polls = 0
-    try:
-        while remaining:
-            try:
-                msg = results.get(timeout=_POLL_SECONDS)
-            except queue.Empty:
-                # a crashed worker loses its pair in flight; the others carry on. When no worker
-                # is left (checked over a few polls, so late messages are still read), stop.
-                if any(p.is_alive() for p in procs):
-                    idle_polls = 0
-                    continue
-                idle_polls += 1
-                if idle_polls < 3:
-                    continue
-                lost = sorted(running[p.pid] for p in procs if p.exitcode and p.pid in running)
-                raise RuntimeError(
-                    f"pair workers exited (exit codes {[p.exitcode for p in procs]}) with "
-                    f"{len(remaining)} pair(s) unfinished; pairs in flight lost: {lost}; the "
-                    "finished pairs are kept (resume the run to compute the rest)"
-                ) from None
-            idle_polls = 0
-            kind = msg[0]
-            if kind == "milp":
-                on_milp(msg[1])  # type: ignore[misc]
-            elif kind == "start":
-                running[msg[2]] = msg[1]
-            elif kind == "done":
-                remaining.discard(msg[1])
-                running = {pid: pr for pid, pr in running.items() if pr != msg[1]}
-                on_done(msg[1], msg[2])
-            elif kind == "error":
-                _, pair, pid, err, tb = msg
-                err.add_note(f"while verifying pair {pair} in worker {pid}:\n{tb}")
-                raise err
-    finally:
-        for p in procs:
-            if remaining and p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=5)
-        for q in (tasks, results):
-            q.cancel_join_thread()
-            q.close()
+    ctx: _Context, todo: list, workers: int, on_done: OnDone, on_milp: Callable | None,
+    stats: ScheduleStats,
+) -> None:  # fmt: skip
+    jobs = [(pair, partial(_pair_job, ctx, *pair, on_milp)) for pair in todo]
+    run_pair_jobs(jobs, workers, lambda pair, res: on_done(pair, res.entry()),
+                  source_hash=ctx.source_hash, stats=stats)  # fmt: skip
 
 
 def _run_ray(
@@ -248,6 +164,7 @@ def verify_pairs(
     address: str | None = None,
     on_pair: OnDone | None = None,
     milp_progress: Callable[[int], Any] | None = None,
+    stats: ScheduleStats | None = None,
 ) -> dict[tuple[int, int], PairEntry]:
     """Verify ``pairs`` (default: all) with ``backend``; the certificate's pair entries.
 
@@ -256,14 +173,17 @@ def verify_pairs(
     :param directions: ``(K, 2)`` directions.
     :param pairs: the pairs to verify (``i < j``), any order.
     :param options: :class:`VerifyOptions` (default: the defaults).
-    :param backend: ``"serial"``, ``"process"`` (a ``spawn`` pool; with one worker or a single
-        pair to do, the work runs in this process instead) or ``"ray"``.
+    :param backend: ``"serial"``, ``"process"`` (``spawn``-ed workers fed one job at a time, see
+        the module docstring; with one worker, the work runs in this process instead) or
+        ``"ray"``.
     :param workers: processes (default: all cores); with Ray, the CPUs of a cluster started here
         (ignored with ``address``).
     :param address: Ray cluster address (``"auto"``, ``"ray://host:10001"``, ...); default: use the
         running Ray, else start a local one.
     :param on_pair: called in this process with ``((i, j), entry)`` as each pair finishes.
     :param milp_progress: called with the number of MILPs finished (serial and process backends).
+    :param stats: filled in with the processes that did the work (serial and process backends):
+        :class:`~shield.verify.scheduler.ScheduleStats`.
     :return: ``{(i, j): entry}`` in :attr:`MultiAgentSystem.pairs` order.
     """
     options = options or VerifyOptions()
@@ -274,7 +194,9 @@ def verify_pairs(
         raise InputError("backend", f"unknown {backend!r}; known: {', '.join(BACKENDS)}")
     if workers is not None:
         workers = check_whole("workers", workers)
-    ctx = _Context(system, tuple(networks), D, options, verifier_source_hash())
+    n = 1 if backend == "serial" else default_workers() if workers is None else int(workers)
+    ctx = _Context(system, tuple(networks), D, options, verifier_source_hash(), n)
+    stats = ScheduleStats() if stats is None else stats
     out: dict[tuple[int, int], PairEntry] = {}
 
     def done(pair: tuple[int, int], entry: PairEntry) -> None:
@@ -286,10 +208,9 @@ def verify_pairs(
         pass
     elif backend == "ray":
         _run_ray(ctx, todo, workers, address, done)
+    elif n == 1:
+        _run_serial(ctx, todo, done, milp_progress)
+        stats.pids.add(os.getpid())
     else:
-        n = default_workers() if workers is None else int(workers)
-        if backend == "serial" or n == 1 or len(todo) == 1:
-            _run_serial(ctx, todo, done, milp_progress)
-        else:
-            _run_processes(ctx, todo, n, done, milp_progress)
+        _run_processes(ctx, todo, n, done, milp_progress, stats)
     return {p: out[p] for p in todo if p in out}

@@ -21,8 +21,9 @@ information: ``None``). Any other HiGHS status raises :class:`VerificationError`
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,7 +52,7 @@ from shield.verify.inputs import (
     check_time_limit,
     check_whole,
 )
-from shield.verify.milp import PairModel
+from shield.verify.milp import LayerBounds, PairModel
 from shield.verify.options import (
     CELLS_DEFAULT_SECONDS,
     HIGHS_MIP_OPTIONS,
@@ -60,11 +61,15 @@ from shield.verify.options import (
     MIP_REL_GAP,
 )
 from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
-from shield.verify.search import solve_directions
-from shield.verify.uncertainty import full_region
+from shield.verify.scheduler import Call, PairJob, drive_here, run_pair_jobs
+from shield.verify.search import StepSearch, StepSpec
+from shield.verify.uncertainty import Region, full_region
 from shield.verify.witnesses import member_witness, step_witnesses
 
-__all__ = ["PairResult", "StepResult", "VerificationError", "verify_pair", "verify_system"]
+__all__ = [
+    "PairResult", "StepResult", "VerificationError", "cells_step", "pair_job", "step_bounds",
+    "verify_pair", "verify_system",
+]
 
 @dataclass
 class StepResult:
@@ -140,7 +145,35 @@ def _empty_step(D: NDArray[np.float64], **profile: Any) -> StepResult:
                       StepProfile(**profile))  # fmt: skip
 
 
-def _solve_step(
+def step_bounds(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    region: Region | None,
+    next_state_in_domain: bool,
+    obbt: bool,
+    obbt_rounds: int,
+) -> tuple[dict[int, LayerBounds], int, int]:
+    """The neuron bounds of one step's model (interval bounds, then ``obbt_rounds`` sweeps of
+    bound tightening when ``obbt``): a job of its own (:class:`shield.verify.scheduler.Call`).
+
+    :return: the bounds, the binaries with interval bounds only, and the LPs solved.
+    """
+    bounds = interval_pair_bounds(system, networks, i, j, region)
+    kw = dict(next_state_in_domain=next_state_in_domain)
+    n_interval = PairModel(system, networks, i, j, target, bounds, region=region, **kw).n_binaries
+    obbt_lps = 0
+    if obbt:
+        bounds, report = tighten_bounds(
+            system, networks, i, j, target, bounds, region=region, rounds=obbt_rounds, **kw
+        )
+        obbt_lps = report.lps
+    return bounds, n_interval, obbt_lps
+
+
+def _milp_step(
     system: MultiAgentSystem,
     networks: Sequence[ReLUNetwork],
     i: int,
@@ -155,9 +188,11 @@ def _solve_step(
     obbt: bool,
     obbt_rounds: int,
     relative_box: bool,
-    workers: int,
+    seeds: int,
     progress: Callable[[int], Any] | None,
-) -> StepResult:
+) -> Generator[Call | StepSearch, Any, StepResult]:
+    """One step by exact MILPs, as jobs (:mod:`shield.verify.scheduler`): the bounds, then the
+    directions."""
     options: dict[str, Any] = {
         **HIGHS_MIP_OPTIONS, "mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap,
     }  # fmt: skip
@@ -170,21 +205,15 @@ def _solve_step(
         if progress is not None:
             progress(len(D))
         return _empty_step(D)
-    bounds = interval_pair_bounds(system, networks, i, j, region)
-    kw = dict(next_state_in_domain=next_state_in_domain)
-    n_interval = PairModel(system, networks, i, j, target, bounds, region=region, **kw).n_binaries
-    obbt_lps = 0
-    if obbt:
-        bounds, report = tighten_bounds(
-            system, networks, i, j, target, bounds, region=region, rounds=obbt_rounds, **kw
-        )
-        obbt_lps = report.lps
+    bounds, n_interval, obbt_lps = yield Call(step_bounds, (
+        system, tuple(networks), i, j, target, region, next_state_in_domain, obbt, obbt_rounds,
+    ))  # fmt: skip
     t1 = time.perf_counter()
-    outcomes, n_bin = solve_directions(
-        system, networks, i, j, target, bounds, D, options,
-        next_state_in_domain=next_state_in_domain, region=region, workers=workers,
-        progress=progress,
-    )  # fmt: skip
+    spec = StepSpec(system, list(networks), i, j, target, bounds, region, next_state_in_domain,
+                    options)  # fmt: skip
+    search = StepSearch(spec, D, seeds=seeds, progress=progress)
+    yield search
+    outcomes, n_bin = search.outcomes, search.solver.model.n_binaries
     t2 = time.perf_counter()
     errors = [(k, o) for k, o in outcomes.items() if o.status.startswith("error:")]
     if errors:
@@ -233,6 +262,7 @@ def _solve_step(
         binaries=n_bin, binaries_interval=n_interval, obbt_lps=obbt_lps, seconds_build=0.0,
         seconds_obbt=t1 - t0, seconds_milp=tuple(seconds), nodes=tuple(nodes),
         seconds_wall_milp=t2 - t1, seconds_witnesses=t3 - t2,
+        processes=len({o.pid for o in outcomes.values() if o.pid}),
     )  # fmt: skip
     return StepResult(
         directions=D.copy(),
@@ -245,18 +275,18 @@ def _solve_step(
     )
 
 
-def _solve_step_cells(
+def cells_step(
     system: MultiAgentSystem,
     networks: Sequence[ReLUNetwork],
     i: int,
     j: int,
     D: NDArray[np.float64],
     target: tuple[NDArray[np.float64], NDArray[np.float64]],
-    *,
     seconds: float,
-    progress: Callable[[int], Any] | None,
 ) -> StepResult:
-    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds, progress=progress)
+    """One step by the cell verifier (:func:`shield.verify.cells.cell_offsets`), with its
+    witnesses: a job of its own (:class:`shield.verify.scheduler.Call`)."""
+    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds)
     K = len(D)
     timing = dict(seconds_milp=(res.seconds / K,) * K, seconds_wall_milp=res.seconds)
     if res.empty:
@@ -312,8 +342,9 @@ def verify_pair(
     :param obbt_rounds: sweeps of the bound tightening over the layers.
     :param relative_box: add the valid bound on ``p_j - p_i`` of the states that can reach the
         target at all (:func:`shield.verify.uncertainty.full_region`) to the model and its bounds.
-    :param workers: processes for the MILPs of one step (:func:`shield.verify.search.
-        solve_directions`); ``1`` solves them here. Offsets are dual bounds either way.
+    :param workers: processes for the jobs of the pair (:mod:`shield.verify.scheduler`: bounds
+        and the MILPs of every direction); ``1`` (or inside a daemonic process) solves them
+        here. Offsets are dual bounds either way.
     :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds) or ``"cells"``
         (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
         sound but looser, for policies that mostly look at their own agent, such as the
@@ -330,6 +361,46 @@ def verify_pair(
         raise InputError("method", f"expected one of {METHODS}, got {method!r}")
     steps = check_whole("steps", steps)
     time_limit = check_time_limit(time_limit)
+    kwargs = dict(
+        next_state_in_domain=bool(next_state_in_domain), time_limit=time_limit,
+        mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, obbt_rounds=obbt_rounds,
+        relative_box=relative_box, method=method, seeds=workers,
+    )  # fmt: skip
+    job = pair_job(system, networks, i, j, D, steps, progress=progress, **kwargs)
+    if workers > 1 and not mp.current_process().daemon:
+        out: dict[Any, PairResult] = {}
+        run_pair_jobs([((i, j), lambda: job)], workers, out.__setitem__)
+        return out[(i, j)]
+    return drive_here(job)
+
+
+def pair_job(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    steps: int = 1,
+    *,
+    next_state_in_domain: bool = False,
+    time_limit: float | None = None,
+    mip_rel_gap: float = MIP_REL_GAP,
+    mip_abs_gap: float = MIP_ABS_GAP,
+    obbt: bool = True,
+    obbt_rounds: int = 1,
+    relative_box: bool = True,
+    method: str = "milp",
+    seeds: int = 1,
+    progress: Callable[[int], Any] | None = None,
+) -> PairJob:
+    """:func:`verify_pair` (inputs already checked, same defaults) as a pair job of
+    :mod:`shield.verify.scheduler`: its heavy parts are yielded as jobs, to run here
+    (:func:`~shield.verify.scheduler.drive_here`) or on worker processes
+    (:func:`~shield.verify.scheduler.run_pair_jobs`); returns the :class:`PairResult`.
+
+    :param seeds: directions of each step that start from a sampled member (the MILPs that
+        start before any other has finished: the number of workers).
+    """
     t0 = time.perf_counter()
     target = (system.collision.H, system.collision.d)
     results: list[StepResult] = []
@@ -342,14 +413,15 @@ def verify_pair(
             continue
         if method == "cells":
             seconds = CELLS_DEFAULT_SECONDS if time_limit is None else time_limit
-            res = _solve_step_cells(system, networks, i, j, D, target, seconds=seconds,
-                                    progress=progress)  # fmt: skip
+            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds))
+            if progress is not None:
+                progress(len(D))
         else:
-            res = _solve_step(
+            res = yield from _milp_step(
                 system, networks, i, j, D, target,
                 next_state_in_domain=next_state_in_domain, time_limit=time_limit,
                 mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt,
-                obbt_rounds=obbt_rounds, relative_box=relative_box, workers=workers,
+                obbt_rounds=obbt_rounds, relative_box=relative_box, seeds=seeds,
                 progress=progress,
             )  # fmt: skip
         results.append(res)

@@ -33,7 +33,7 @@ from rebar_env.system import MultiAgentSystem
 from shield.certificate import Certificate, PairEntry, load_certificate, write_certificate
 from shield.errors import ResumeError
 from shield.network import ReLUNetwork
-from shield.verify.backends import Backend, default_workers, verify_pairs
+from shield.verify.backends import Backend, ScheduleStats, verify_pairs
 from shield.verify.cache import PairCache, hash_fields, key_fields
 from shield.verify.inputs import check_directions, check_networks, check_pairs
 from shield.verify.options import VerifyOptions
@@ -64,7 +64,8 @@ class RunReport:
     :param outcomes: one per pair in the certificate, in system order.
     :param seconds: wall time of the run.
     :param backend: the backend used.
-    :param workers: the workers used (``None``: Ray's choice).
+    :param workers: the processes that did the work (``0``: nothing to compute; ``None``: Ray's
+        choice).
     :param cache_dir: the cache folder used (``None``: no cache).
     :param notes: things the caller may want to print (a missing file to resume, a damaged
         cache entry...).
@@ -230,16 +231,18 @@ def run_verification(
         data = write()
         bars.pair(pair, entry)
 
+    stats = ScheduleStats()
     try:
         verify_pairs(
             system, networks, D, todo, options, backend=backend, workers=workers,
             address=address, on_pair=on_pair, milp_progress=bars.milp if progress else None,
+            stats=stats,
         )  # fmt: skip
     finally:
         bars.close()
     outcomes = [PairOutcome(p, sources[p], entries[p])  # type: ignore[arg-type]
                 for p in sorted(entries, key=order.__getitem__)]  # fmt: skip
-    used = None if backend == "ray" else 1 if backend == "serial" else workers or default_workers()
+    used = None if backend == "ray" else stats.processes
     return RunReport(
         certificate=data, outcomes=outcomes, seconds=time.perf_counter() - t0, backend=backend,
         workers=used, cache_dir=None if cache is None else str(cache.root), notes=notes,

@@ -19,22 +19,20 @@ directions are solved in three passes over the angular order: every fourth, then
 between those, then the rest (each pass's directions start as soon as their two neighbours are
 done, so no process waits for a whole pass).
 
-:func:`solve_directions` runs this schedule in this process (``workers=1``) or hands one direction
-at a time to ``workers`` processes (``spawn``), each with its own ``Highs`` (HiGHS's thread pool is
-per process; ``threads`` is never changed), and every MILP starts from the best point found by any
-of them. Inside a daemonic process (e.g. a ``multiprocessing.Pool`` worker, which may not have
-children) it falls back to one process. ``spawn`` re-imports the caller's main module in each
-worker, so a script that uses ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
+:class:`StepSearch` is this schedule as jobs: it hands out one direction at a time with the pool's
+best start for it, to be solved in this process (:meth:`StepSearch.run_here`) or by a worker
+process of :mod:`shield.verify.scheduler` (which keeps every worker busy with the directions of
+all the pairs and steps in flight; each worker has its own ``Highs``, HiGHS's thread pool being
+per process, and ``threads`` is never changed), and takes the outcomes back.
 The results are the same as in one process up to the MILP tolerances and ``IMPLIED_TOL``: every
 offset is a dual bound or a combination of two, whatever the starting points.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import os
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,7 +50,7 @@ from shield.verify.pieces import POLISH_MOVES, PieceSearch
 from shield.verify.rbpua import closed_loop_step, reaches_target, sample_states
 from shield.verify.uncertainty import Region
 
-__all__ = ["DirectionOutcome", "DirectionSolver", "solve_directions"]
+__all__ = ["IMPLIED_TOL", "DirectionOutcome", "DirectionSolver", "StepSearch", "StepSpec"]
 
 _MS = highspy.HighsModelStatus
 
@@ -70,6 +68,7 @@ class DirectionOutcome:
     :param witness: the best state found ``(s, [y, ...])`` or ``None``.
     :param solution: the best point found (all columns of the model), shared with the other
         directions' MILPs; ``None`` if there is none (or for an implied direction).
+    :param pid: the process that solved the MILP (``0``: no MILP, an implied direction).
     """
 
     status: str
@@ -78,6 +77,7 @@ class DirectionOutcome:
     nodes: int
     witness: tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None
     solution: NDArray[np.float64] | None = None
+    pid: int = 0
 
 
 SEED_SAMPLES = 20_000
@@ -210,12 +210,12 @@ class DirectionSolver:
             status = "error:" + h.modelStatusToString(ms)
         return DirectionOutcome(
             status, bound, time.perf_counter() - t0,
-            int(info.mip_node_count), witness, x,
+            int(info.mip_node_count), witness, x, os.getpid(),
         )  # fmt: skip
 
 
 @dataclass
-class _Spec:
+class StepSpec:
     """What a worker process needs to rebuild the model (picklable)."""
 
     system: MultiAgentSystem
@@ -243,20 +243,6 @@ optimum. On the reference pairs, 7 of the 40 directions of the single integrator
 double integrator are implied; with this alone (before the starts of :meth:`DirectionSolver.polish`
 and :meth:`DirectionSolver.seed`), side by side with the previous schedule on 2 workers, the pairs
 took 0.84-0.98x and 0.85-0.93x the time (``benchmarks/bench_verify.py``)."""
-
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(spec: _Spec) -> None:
-    _WORKER["solver"] = spec.solver()
-
-
-def _worker_solve(c: NDArray[np.float64], start: NDArray[np.float64] | None) -> DirectionOutcome:
-    solver: DirectionSolver = _WORKER["solver"]
-    if start is not None:
-        solver.add_start(start)
-    return solver.solve(c)
-
 
 def _angular_order(D: NDArray[np.float64]) -> list[int]:
     """Direction indices sorted by angle."""
@@ -316,82 +302,80 @@ class _Schedule:
         return DirectionOutcome("implied", float(bound), 0.0, 0, witness)
 
 
-def solve_directions(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    target: tuple[NDArray[np.float64], NDArray[np.float64]],
-    bounds: dict[int, LayerBounds],
-    D: NDArray[np.float64],
-    options: dict[str, Any],
-    *,
-    next_state_in_domain: bool,
-    region: Region | None = None,
-    workers: int = 1,
-    progress: Callable[[int], Any] | None = None,
-    implied_tol: float | None = IMPLIED_TOL,
-) -> tuple[dict[int, DirectionOutcome], int]:
-    """Solve the MILP of every direction (rows of ``D``) of one step.
+class StepSearch:
+    """The directions of one step as jobs, in the schedule of the module docstring.
 
-    :param workers: processes to use (``1``: this process).
+    It holds the step's :class:`DirectionSolver` (the pool of starts, the local search) and hands
+    out one direction at a time (:meth:`next_job`) with the pool's best start for it; whoever
+    solves the MILP (this process, or a worker of :mod:`shield.verify.scheduler`) hands the
+    outcome back (:meth:`deliver`), and its point joins the pool. Directions implied by their
+    neighbours are recorded on the way, without a MILP.
+
+    :param spec: the step's model.
+    :param D: ``(K, 2)`` directions.
     :param implied_tol: :data:`IMPLIED_TOL`; ``None`` solves the MILP of every direction.
-    :return: the outcome per direction index (directions are missing only after an infeasible
-        outcome, which stops the search: the feasible set is the same for every direction) and
-        the number of binaries of the model.
+    :param seeds: how many of the first directions get a sampled start
+        (:meth:`DirectionSolver.seed`): the MILPs that start before any other has finished.
+    :param progress: called with ``1`` as each direction is settled.
     """
-    spec = _Spec(
-        system, list(networks), i, j, target, bounds, region, next_state_in_domain,
-        dict(options),
-    )  # fmt: skip
-    if mp.current_process().daemon:
-        workers = 1
-    workers = max(1, min(int(workers), len(D)))
-    solver = spec.solver()  # solves in this process; with workers, it keeps the shared pool
-    schedule = _Schedule(D, implied_tol)
-    out = schedule.done
-    running: dict[Any, int] = {}
-    pool = None
-    if workers > 1:
-        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker_init, initargs=(spec,))  # fmt: skip
 
-    def record(k: int, res: DirectionOutcome) -> None:
-        out[k] = res
-        if pool is not None and res.solution is not None:
-            solver.add_start(res.solution)
-        if progress is not None:
-            progress(1)
+    def __init__(
+        self,
+        spec: StepSpec,
+        D: NDArray[np.float64],
+        *,
+        implied_tol: float | None = IMPLIED_TOL,
+        seeds: int = 1,
+        progress: Callable[[int], Any] | None = None,
+    ) -> None:
+        self.spec, self.D, self.progress = spec, D, progress
+        self.solver = spec.solver()
+        self.schedule = _Schedule(D, implied_tol)
+        self.outcomes: dict[int, DirectionOutcome] = self.schedule.done
+        self.in_flight: set[int] = set()
+        self.stopped = False  # an infeasible outcome: the feasible set is empty for every k
+        if spec.target is not None and len(D):
+            for k in self.schedule.pending[: max(1, int(seeds))]:
+                self.solver.seed(D[k])
 
-    if target is not None and len(D):
-        for k in schedule.pending[:workers]:  # the MILPs that would start without a pool
-            solver.seed(D[k])
-    try:
-        stop = False
-        while not stop and (schedule.pending or running):
-            while not stop and len(running) < workers:
-                k = schedule.take_ready()
-                if k is None:
-                    break
-                value, start = solver.best_start(D[k])
-                witness = None if start is None else solver.witness(start)
-                implied = schedule.implied(k, value, witness)
-                if implied is not None:
-                    record(k, implied)
-                elif pool is None:
-                    record(k, solver.solve(D[k]))
-                    stop = out[k].status == "infeasible"
-                else:
-                    running[pool.submit(_worker_solve, D[k], start)] = k
-            if running:
-                finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    k = running.pop(fut)
-                    record(k, fut.result())
-                    stop = stop or out[k].status == "infeasible"
-        for fut in list(running):  # after an infeasible outcome: let the others finish
-            record(running.pop(fut), fut.result())
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-    return out, solver.model.n_binaries
+    @property
+    def done(self) -> bool:
+        """Every direction is settled (or the set was found empty) and none is in flight."""
+        return (self.stopped or not self.schedule.pending) and not self.in_flight
+
+    def next_job(self) -> tuple[int, NDArray[np.float64] | None] | None:
+        """The next direction to solve and its start (``None``: nothing is ready now)."""
+        solver = self.solver
+        while not self.stopped:
+            k = self.schedule.take_ready()
+            if k is None:
+                return None
+            value, start = solver.best_start(self.D[k])
+            witness = None if start is None else solver.witness(start)
+            implied = self.schedule.implied(k, value, witness)
+            if implied is None:
+                self.in_flight.add(k)
+                return k, start
+            self.deliver(k, implied, shared=False)
+        return None
+
+    def deliver(self, k: int, outcome: DirectionOutcome, *, shared: bool = True) -> None:
+        """Record direction ``k``'s outcome; ``shared``: its point joins the pool (an outcome of
+        :meth:`solve_here` is already in it)."""
+        self.in_flight.discard(k)
+        self.outcomes[k] = outcome
+        if shared and outcome.solution is not None:
+            self.solver.add_start(outcome.solution)
+        self.stopped = self.stopped or outcome.status == "infeasible"
+        if self.progress is not None:
+            self.progress(1)
+
+    def solve_here(self, k: int) -> None:
+        """Solve direction ``k`` (from :meth:`next_job`) in this process."""
+        self.deliver(k, self.solver.solve(self.D[k]), shared=False)
+
+    def run_here(self) -> dict[int, DirectionOutcome]:
+        """Solve every direction in this process; the outcomes (see :attr:`outcomes`)."""
+        while (job := self.next_job()) is not None:
+            self.solve_here(job[0])
+        return self.outcomes

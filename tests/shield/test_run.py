@@ -31,6 +31,7 @@ from shield.verify.inputs import parse_pairs
 from shield.verify.options import VerifyOptions
 from shield.verify.rebar import verify_pair
 from shield.verify.run import run_verification
+from shield.verify.search import IMPLIED_TOL
 from training.cli import main
 
 N = 3
@@ -62,6 +63,22 @@ def setup(tmp_path_factory):
 
 def _strip(cert) -> dict:
     return strip_timings(cert)
+
+
+def _assert_same_sets(cert, ref) -> None:
+    """``cert`` holds the sets of ``ref`` as a run on worker processes gives them: everything but
+    the steps is equal; each offset is a dual bound from other MILP starts (and a direction may be
+    implied in one run, solved in the other), so offsets agree to the implied tolerance and the
+    witnesses (the best members each run found) may differ."""
+    a, b = _strip(cert), _strip(ref)
+    steps_a = [p.pop("steps") for p in a["pairs"]]
+    steps_b = [p.pop("steps") for p in b["pairs"]]
+    assert a == b
+    for sa, sb in zip(steps_a, steps_b, strict=True):
+        for x, y in zip(sa, sb, strict=True):
+            assert x["empty"] == y["empty"] and x["verified_safe"] == y["verified_safe"]
+            np.testing.assert_allclose(np.array(x["offsets"], float), np.array(y["offsets"], float),
+                                       atol=IMPLIED_TOL + 1e-6)  # fmt: skip
 
 
 # -- --pairs -------------------------------------------------------------------------------------
@@ -124,7 +141,7 @@ def test_process_pool_gives_the_serial_certificate(setup, tmp_path):
     assert rep.workers == 2 and rep.pairs("computed") == setup["system"].pairs
     on_disk = json.loads((tmp_path / "pool.json").read_text())
     assert [p["agents"] for p in on_disk["pairs"]] == [[0, 1], [0, 2], [1, 2]]
-    assert _strip(on_disk) == _strip(setup["ref"].certificate)
+    _assert_same_sets(on_disk, setup["ref"].certificate)
 
 
 def test_verify_pairs_subset_any_order(setup):
@@ -133,7 +150,9 @@ def test_verify_pairs_subset_any_order(setup):
     assert list(out) == [(0, 1), (1, 2)]
     ref = {e.agents: e for e in setup["ref"].certificate.entries}
     for pair, entry in out.items():
-        assert entry.steps[0].offsets == ref[pair].steps[0].offsets
+        np.testing.assert_allclose(np.array(entry.steps[0].offsets, float),
+                                   np.array(ref[pair].steps[0].offsets, float),
+                                   atol=IMPLIED_TOL + 1e-6)  # fmt: skip
 
 
 @pytest.mark.slow
@@ -166,7 +185,8 @@ def test_resume_after_a_partial_run_recomputes_nothing(setup, tmp_path):
     final = load_certificate(out)
     # the resumed pair is the very entry of the first run (its timings too)
     assert final.pair(0, 2).to_dict() == first.certificate.entries[0].to_dict()
-    assert final.complete and _strip(final) == _strip(setup["ref"].certificate)
+    assert final.complete
+    _assert_same_sets(final, setup["ref"].certificate)
     # resuming a complete certificate computes nothing
     again = run_verification(setup["system"], setup["nets"], setup["paths"], setup["D"], out,
                              resume=True)  # fmt: skip
@@ -225,7 +245,7 @@ def test_interrupted_pool_keeps_finished_pairs(setup, tmp_path, monkeypatch):
     cert = load_certificate(out)
     assert len(cert.pairs) == 1 and writes == [0, 1]
     assert not [p for p in __import__("multiprocessing").active_children()
-                if p.name.startswith("rebar-pair-worker")]  # fmt: skip
+                if p.name.startswith("rebar-verify-worker")]  # fmt: skip
 
 
 def test_resume_refuses_another_verification(setup, tmp_path):
@@ -258,7 +278,7 @@ def test_cli_pairs_then_resume(setup, tmp_path, capsys):
     assert main([*base, "--resume"]) == 0
     text = capsys.readouterr().out
     assert "(2 computed, 0 cached, 1 resumed)" in text
-    assert _strip(load_certificate(out)) == _strip(setup["ref"].certificate)
+    _assert_same_sets(load_certificate(out), setup["ref"].certificate)
     # a certificate for other policies is refused with a clear error
     other = tmp_path / "other.npz"
     save_network(tiny_net(77, setup["system"].joint_state_dim), other)

@@ -12,7 +12,8 @@ from shield.verify.milp import PairModel
 from shield.verify.pair_bounds import interval_pair_bounds
 from shield.verify.rbpua import rbpua_samples
 from shield.verify.rebar import verify_pair
-from shield.verify.search import IMPLIED_TOL, DirectionSolver, _Schedule, solve_directions
+from shield.verify.scheduler import drive_here, run_pair_jobs
+from shield.verify.search import IMPLIED_TOL, DirectionSolver, StepSearch, StepSpec, _Schedule
 from shield.verify.uncertainty import Region, full_region, measurement_box, noise_radius
 
 from .test_encoding import _check_fixed_inputs, _random_nets
@@ -153,6 +154,21 @@ def test_schedule_gives_every_later_direction_both_neighbours_first():
     assert _Schedule(unit_directions(6), IMPLIED_TOL).brackets == {}  # too few directions
 
 
+def _solve_step(spec, D, tol, workers):
+    """The outcomes of one step's directions, in this process or on ``workers`` processes."""
+
+    def job():
+        search = StepSearch(spec, D, implied_tol=tol, seeds=workers)
+        yield search
+        return search.outcomes
+
+    if workers == 1:
+        return drive_here(job())
+    out = {}
+    run_pair_jobs([("step", job)], workers, out.__setitem__)
+    return out["step"]
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_implied_offsets_are_sound_and_within_the_tolerance(workers):
     """A set whose support points are few vertices: most directions are implied by their
@@ -163,9 +179,9 @@ def test_implied_offsets_are_sound_and_within_the_tolerance(workers):
     region = full_region(system, 0, 1, target)
     bounds = interval_pair_bounds(system, nets, 0, 1, region)
     D = unit_directions(16)
-    kw = dict(next_state_in_domain=False, region=region)
-    exact, _ = solve_directions(system, nets, 0, 1, target, bounds, D, {}, implied_tol=None, **kw)
-    fast, _ = solve_directions(system, nets, 0, 1, target, bounds, D, {}, workers=workers, **kw)
+    spec = StepSpec(system, nets, 0, 1, target, bounds, region, False, {})
+    exact = _solve_step(spec, D, None, 1)
+    fast = _solve_step(spec, D, IMPLIED_TOL, workers)
     assert all(exact[k].status == "optimal" for k in range(16))
     implied = [k for k in range(16) if fast[k].status == "implied"]
     assert len(implied) >= 4

@@ -217,7 +217,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"pairs: {len(cert.entries)}/{n_all} in the certificate ({report.count('computed')} "
           f"computed, {report.count('cached')} cached, {report.count('resumed')} resumed) in "
           f"{report.seconds:.1f} s [{report.backend}"
-          f"{'' if report.workers is None else f', {report.workers} workers'}]")  # fmt: skip
+          f"{'' if not report.workers else f', {report.workers} worker'}"
+          f"{'s' if (report.workers or 0) > 1 else ''}]")  # fmt: skip
     if not cert.complete:
         print("certificate incomplete: verify the other pairs (e.g. with --resume) for a "
               "system verdict")  # fmt: skip
