@@ -150,19 +150,19 @@ def parse_pairs(spec: str | None, n_agents: int) -> list[tuple[int, int]]:
     return [p for p in all_pairs if p in seen]
 
 
-def check_time_limit(time_limit: Any) -> float | None:
+def check_time_limit(time_limit: Any, name: str = "time_limit") -> float | None:
     """``None`` or positive finite seconds, as a float.
 
-    :raises InputError: field ``time_limit``.
+    :raises InputError: field ``name``.
     """
     if time_limit is None:
         return None
     try:
         t = float(time_limit)
     except (TypeError, ValueError):
-        raise InputError("time_limit", f"must be positive seconds, got {time_limit!r}") from None
+        raise InputError(name, f"must be positive seconds, got {time_limit!r}") from None
     if not math.isfinite(t) or t <= 0:
-        raise InputError("time_limit", f"must be positive seconds, got {time_limit!r}")
+        raise InputError(name, f"must be positive seconds, got {time_limit!r}")
     return t
 
 

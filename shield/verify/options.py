@@ -23,6 +23,8 @@ from shield.network import ReLUNetwork
 from shield.verify.inputs import check_time_limit, check_whole
 
 __all__ = [
+    "AUTO_GIVE_UP",
+    "AUTO_MILP_SECONDS",
     "CELLS_DEFAULT_SECONDS",
     "HIGHS_MIP_OPTIONS",
     "METHODS",
@@ -59,10 +61,20 @@ effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1 and 16 are
 and 12 within noise), symmetry detection, presolve, the LP age limit and the dual simplex edge
 weights.
 """
-METHODS = ("milp", "cells")
-"""``"milp"``: exact MILPs (offsets are MIP dual bounds); ``"cells"``: the cell bound."""
+METHODS = ("auto", "milp", "cells")
+"""``"milp"``: exact MILPs (offsets are MIP dual bounds); ``"cells"``: the cell bound; ``"auto"``:
+exact MILPs with a time limit, and where they stop there (:data:`AUTO_GIVE_UP` in a row), the
+step's cell bound too, the larger per direction (:func:`shield.verify.rebar.verify_pair`)."""
 CELLS_DEFAULT_SECONDS = 60.0
-"""Seconds per step of ``method="cells"`` when no ``time_limit`` is given."""
+"""Seconds per step of ``method="cells"`` when no ``time_limit`` is given (and of the cell bound
+of ``method="auto"``)."""
+AUTO_MILP_SECONDS = 30.0
+"""``method="auto"``: seconds per MILP when no ``time_limit`` is given. The MILPs of the reference
+pairs take at most 3.6 s each; those of a ``vector-field-10`` pair of the paper's [20, 20]
+policies do not finish in minutes."""
+AUTO_GIVE_UP = 2
+"""``method="auto"``: after this many MILPs of a step in a row stop at their time limit, the step's
+remaining directions are bounded by the cells alone (their MILPs would stop there too)."""
 
 
 @dataclass(frozen=True)
@@ -79,8 +91,11 @@ class VerifyOptions:
     :param mip_rel_gap: HiGHS relative MIP gap.
     :param mip_abs_gap: HiGHS absolute MIP gap.
     :param obbt: tighten the neuron bounds by LPs before the MILPs.
-    :param method: ``"milp"`` (exact) or ``"cells"`` (:mod:`shield.verify.cells`; ``time_limit`` is
-        then the seconds per step).
+    :param method: ``"auto"`` (the default: exact MILPs of at most ``time_limit`` seconds,
+        default :data:`AUTO_MILP_SECONDS`, and the step's cell bound too when
+        :data:`AUTO_GIVE_UP` of them in a row stop there), ``"milp"``
+        (exact, no time limit unless given) or ``"cells"`` (:mod:`shield.verify.cells`;
+        ``time_limit`` is then the seconds per step).
     """
 
     steps: int = 1
@@ -89,7 +104,7 @@ class VerifyOptions:
     mip_rel_gap: float = MIP_REL_GAP
     mip_abs_gap: float = MIP_ABS_GAP
     obbt: bool = True
-    method: str = "milp"
+    method: str = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -125,8 +140,13 @@ class VerifyOptions:
         """The options :func:`shield.certificate.build_certificate` records beyond its own."""
         if self.method == "cells":  # the MILP's options play no part
             return {"method": "cells", "margin": CELL_MARGIN_RULE}
-        return {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
-                "obbt": self.obbt, "method": self.method}  # fmt: skip
+        out = {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
+               "obbt": self.obbt, "method": self.method}  # fmt: skip
+        if self.method == "auto":
+            out.update(auto_milp_seconds=AUTO_MILP_SECONDS, auto_give_up=AUTO_GIVE_UP,
+                       auto_cells_seconds=f"min({CELLS_DEFAULT_SECONDS:g}, directions x MILP "
+                       "time limit)", cells_margin=CELL_MARGIN_RULE)  # fmt: skip
+        return out
 
     def certificate(
         self,

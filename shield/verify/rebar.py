@@ -36,6 +36,7 @@ from shield.certificate import (
     STATUS_CELL_BOUND,
     STATUS_INFEASIBLE,
     STATUS_OPTIMAL,
+    STATUS_TIME_LIMIT,
     PairEntry,
     StepEntry,
     StepProfile,
@@ -54,6 +55,8 @@ from shield.verify.inputs import (
 )
 from shield.verify.milp import LayerBounds, PairModel
 from shield.verify.options import (
+    AUTO_GIVE_UP,
+    AUTO_MILP_SECONDS,
     CELLS_DEFAULT_SECONDS,
     HIGHS_MIP_OPTIONS,
     METHODS,
@@ -190,9 +193,11 @@ def _milp_step(
     relative_box: bool,
     seeds: int,
     progress: Callable[[int], Any] | None,
-) -> Generator[Call | StepSearch, Any, StepResult]:
+    give_up: int | None = None,
+) -> Generator[Call | StepSearch, Any, tuple[StepResult, bool]]:
     """One step by exact MILPs, as jobs (:mod:`shield.verify.scheduler`): the bounds, then the
-    directions."""
+    directions. Returns the step and whether the search gave up (``give_up`` stopped MILPs in a
+    row; the directions left have no bound)."""
     options: dict[str, Any] = {
         **HIGHS_MIP_OPTIONS, "mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap,
     }  # fmt: skip
@@ -204,14 +209,14 @@ def _milp_step(
         # no state of X can reach the target (the relative box misses X): empty
         if progress is not None:
             progress(len(D))
-        return _empty_step(D)
+        return _empty_step(D), False
     bounds, n_interval, obbt_lps = yield Call(step_bounds, (
         system, tuple(networks), i, j, target, region, next_state_in_domain, obbt, obbt_rounds,
     ))  # fmt: skip
     t1 = time.perf_counter()
     spec = StepSpec(system, list(networks), i, j, target, bounds, region, next_state_in_domain,
                     options)  # fmt: skip
-    search = StepSearch(spec, D, seeds=seeds, progress=progress)
+    search = StepSearch(spec, D, seeds=seeds, progress=progress, give_up=give_up)
     yield search
     outcomes, n_bin = search.outcomes, search.solver.model.n_binaries
     t2 = time.perf_counter()
@@ -235,6 +240,14 @@ def _milp_step(
     nodes: list[int] = []
     for k in range(len(D)):
         o = outcomes.get(k)
+        if not empty and o is None:  # not attempted (the search gave up): no bound
+            offsets.append(None)
+            status.append(STATUS_TIME_LIMIT)
+            seconds.append(0.0)
+            nodes.append(0)
+            if progress is not None:
+                progress(1)
+            continue
         if empty or o is None:
             offsets.append(None)
             status.append(STATUS_INFEASIBLE)
@@ -264,7 +277,7 @@ def _milp_step(
         seconds_wall_milp=t2 - t1, seconds_witnesses=t3 - t2,
         processes=len({o.pid for o in outcomes.values() if o.pid}),
     )  # fmt: skip
-    return StepResult(
+    step = StepResult(
         directions=D.copy(),
         offsets=offsets,
         empty=empty,
@@ -273,6 +286,7 @@ def _milp_step(
         profile=profile,
         witnesses=witnesses,
     )
+    return step, search.abandoned
 
 
 def cells_step(
@@ -305,6 +319,40 @@ def cells_step(
     )  # fmt: skip
 
 
+def _larger_bounds(
+    system: MultiAgentSystem, i: int, j: int, milp: StepResult, cells: StepResult
+) -> StepResult:
+    """``method="auto"``: per direction, the larger of two sound offsets (a MILP's, optimal or
+    stopped by its time limit, and the cell bound) with its status, and the better witness (the
+    smaller ``c . Δ``: both are checked true members)."""
+    if cells.empty:
+        if any(w is not None for w in milp.witnesses):
+            raise VerificationError(
+                f"pair ({i}, {j}): the cell verifier found the set empty while the MILPs found a "
+                "member; no sound result"
+            )
+        return cells
+    offsets, status, witnesses, members = [], [], [], []
+    for k in range(len(milp.offsets)):
+        m, c = milp.offsets[k], cells.offsets[k]
+        use_cell = c is not None and (m is None or c > m)
+        offsets.append(c if use_cell else m)
+        status.append(STATUS_CELL_BOUND if use_cell else milp.status[k])
+        pair = [w for w in (milp.witnesses[k], cells.witnesses[k]) if w is not None]
+        best = min(pair, key=lambda w: w.value) if pair else None
+        witnesses.append(best)
+        members.append(None if best is None else best.value)
+    prof = milp.profile
+    profile = StepProfile(**{**prof.__dict__, "members_min": tuple(members),
+                             "seconds_wall_milp": prof.seconds_wall_milp
+                             + cells.profile.seconds_wall_milp})  # fmt: skip
+    return StepResult(
+        directions=milp.directions, offsets=offsets, empty=False, status=status,
+        verified_safe=step_verified_safe(system.collision, milp.directions, offsets, False),
+        profile=profile, witnesses=witnesses,
+    )  # fmt: skip
+
+
 def verify_pair(
     system: MultiAgentSystem,
     networks: Sequence[ReLUNetwork],
@@ -323,6 +371,7 @@ def verify_pair(
     relative_box: bool = True,
     workers: int = 1,
     method: str = "milp",
+    auto_cells_seconds: float | None = None,
 ) -> PairResult:
     """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
 
@@ -345,11 +394,18 @@ def verify_pair(
     :param workers: processes for the jobs of the pair (:mod:`shield.verify.scheduler`: bounds
         and the MILPs of every direction); ``1`` (or inside a daemonic process) solves them
         here. Offsets are dual bounds either way.
-    :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds) or ``"cells"``
+    :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds), ``"auto"`` (exact MILPs
+        of at most ``time_limit`` seconds each, default :data:`~shield.verify.options.
+        AUTO_MILP_SECONDS`; when :data:`~shield.verify.options.AUTO_GIVE_UP` of them in a row stop
+        at their limit, the step's other directions are left to the step's cell bound, and each
+        direction gets the larger of its two sound offsets, its status saying which) or
+        ``"cells"``
         (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
         sound but looser, for policies that mostly look at their own agent, such as the
         vector-field ones; ``time_limit`` is then the seconds per step, default
         ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused).
+    :param auto_cells_seconds: ``method="auto"``: seconds of a step's cell bound (default: the
+        directions times the MILP time limit, at most ``CELLS_DEFAULT_SECONDS``).
     :raises InputError: a bad input (naming the field).
     :raises VerificationError: HiGHS ended a MILP without a sound answer.
     """
@@ -365,6 +421,7 @@ def verify_pair(
         next_state_in_domain=bool(next_state_in_domain), time_limit=time_limit,
         mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, obbt_rounds=obbt_rounds,
         relative_box=relative_box, method=method, seeds=workers,
+        auto_cells_seconds=check_time_limit(auto_cells_seconds, "auto_cells_seconds"),
     )  # fmt: skip
     job = pair_job(system, networks, i, j, D, steps, progress=progress, **kwargs)
     if workers > 1 and not mp.current_process().daemon:
@@ -392,6 +449,7 @@ def pair_job(
     method: str = "milp",
     seeds: int = 1,
     progress: Callable[[int], Any] | None = None,
+    auto_cells_seconds: float | None = None,
 ) -> PairJob:
     """:func:`verify_pair` (inputs already checked, same defaults) as a pair job of
     :mod:`shield.verify.scheduler`: its heavy parts are yielded as jobs, to run here
@@ -417,13 +475,23 @@ def pair_job(
             if progress is not None:
                 progress(len(D))
         else:
-            res = yield from _milp_step(
+            auto = method == "auto"
+            res, gave_up = yield from _milp_step(
                 system, networks, i, j, D, target,
-                next_state_in_domain=next_state_in_domain, time_limit=time_limit,
+                next_state_in_domain=next_state_in_domain,
+                time_limit=AUTO_MILP_SECONDS if auto and time_limit is None else time_limit,
                 mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt,
                 obbt_rounds=obbt_rounds, relative_box=relative_box, seeds=seeds,
-                progress=progress,
+                progress=progress, give_up=AUTO_GIVE_UP if auto else None,
             )  # fmt: skip
+            if auto and gave_up:
+                seconds = auto_cells_seconds
+                if seconds is None:  # at most what the step's MILPs could have taken
+                    milp_seconds = AUTO_MILP_SECONDS if time_limit is None else time_limit
+                    seconds = min(CELLS_DEFAULT_SECONDS, len(D) * milp_seconds)
+                cells = yield Call(cells_step, (system, tuple(networks), i, j, D, target,
+                                                seconds))  # fmt: skip
+                res = _larger_bounds(system, i, j, res, cells)
         results.append(res)
         keep = [k for k, o in enumerate(res.offsets) if o is not None]
         # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)

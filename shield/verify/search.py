@@ -317,6 +317,8 @@ class StepSearch:
     :param seeds: how many of the first directions get a sampled start
         (:meth:`DirectionSolver.seed`): the MILPs that start before any other has finished.
     :param progress: called with ``1`` as each direction is settled.
+    :param give_up: after this many MILPs in a row stopped by their time limit, hand out no more
+        directions (:attr:`abandoned`; the caller bounds the rest another way); ``None``: never.
     """
 
     def __init__(
@@ -327,8 +329,11 @@ class StepSearch:
         implied_tol: float | None = IMPLIED_TOL,
         seeds: int = 1,
         progress: Callable[[int], Any] | None = None,
+        give_up: int | None = None,
     ) -> None:
-        self.spec, self.D, self.progress = spec, D, progress
+        self.spec, self.D, self.progress, self.give_up = spec, D, progress, give_up
+        self.abandoned = False  # give_up time-limited MILPs in a row: no more directions
+        self._timed_out = 0
         self.solver = spec.solver()
         self.schedule = _Schedule(D, implied_tol)
         self.outcomes: dict[int, DirectionOutcome] = self.schedule.done
@@ -341,12 +346,13 @@ class StepSearch:
     @property
     def done(self) -> bool:
         """Every direction is settled (or the set was found empty) and none is in flight."""
-        return (self.stopped or not self.schedule.pending) and not self.in_flight
+        over = self.stopped or self.abandoned or not self.schedule.pending
+        return over and not self.in_flight
 
     def next_job(self) -> tuple[int, NDArray[np.float64] | None] | None:
         """The next direction to solve and its start (``None``: nothing is ready now)."""
         solver = self.solver
-        while not self.stopped:
+        while not (self.stopped or self.abandoned):
             k = self.schedule.take_ready()
             if k is None:
                 return None
@@ -367,6 +373,10 @@ class StepSearch:
         if shared and outcome.solution is not None:
             self.solver.add_start(outcome.solution)
         self.stopped = self.stopped or outcome.status == "infeasible"
+        if outcome.status != "implied":
+            self._timed_out = self._timed_out + 1 if outcome.status == "time_limit" else 0
+            if self.give_up is not None and self._timed_out >= self.give_up:
+                self.abandoned = True
         if self.progress is not None:
             self.progress(1)
 

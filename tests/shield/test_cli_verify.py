@@ -91,12 +91,12 @@ def test_verify_reports_implied_directions(tmp_path, capsys):
 
 def test_verify_reports_stopped_milps(tmp_path, reference, capsys):
     """MILPs stopped by ``--time-limit`` are counted in the status column and under the table,
-    with the hint towards ``--method cells``; the certificate records them as ``time_limit``."""
+    with the hint towards ``--method auto``; the certificate records them as ``time_limit``."""
     pols = [str(REFERENCE / "rebar-policies/single_integrator" / f"avoid_agent_{k}_19.npz")
             for k in (1, 2)]  # fmt: skip
     out = tmp_path / "cert.json"
     rc = main(["verify", "--scenario", "rvo-pair-si", "--policies", *pols, "--directions", "4",
-               "--time-limit", "0.001", "--out", str(out), "--no-progress",
+               "--time-limit", "0.001", "--method", "milp", "--out", str(out), "--no-progress",
                "--no-cache"])  # fmt: skip
     assert rc == 0
     text = capsys.readouterr().out
@@ -105,5 +105,5 @@ def test_verify_reports_stopped_milps(tmp_path, reference, capsys):
     assert n >= 1
     row = next(line for line in text.splitlines() if "(0, 1)" in line)
     assert f"{n} stopped" in row
-    assert f"directions: {n} of 4 MILPs stopped at --time-limit" in text
-    assert "--method cells" in text
+    assert f"directions: {n} of 4 bounded by a MILP stopped at its time limit" in text
+    assert "--method auto adds the cell bound" in text

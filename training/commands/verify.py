@@ -73,16 +73,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--time-limit",
         type=float,
         default=None,
-        help="seconds per MILP (a stopped MILP still gives a sound, looser bound); with "
-        "--method cells, seconds per step (default 60)",
+        help="seconds per MILP (a stopped MILP still gives a sound, looser bound; default: "
+        "30 with --method auto, none with milp); with --method cells, seconds per step "
+        "(default 60)",
     )
     parser.add_argument(
         "--method",
-        choices=("milp", "cells"),
-        default="milp",
-        help="milp: exact MILPs (default); cells: sound cell bounds over each agent's own "
-        "state and noise, fast and looser, for policies that mostly look at their own agent "
-        "(vector-field)",
+        choices=("auto", "milp", "cells"),
+        default="auto",
+        help="auto (default): exact MILPs within --time-limit; when two in a row stop there, "
+        "the step's cell bound too (at most 60 s), the larger per direction; milp: exact MILPs "
+        "only; "
+        "cells: sound cell bounds over each agent's own state and noise, fast and looser, for "
+        "policies that mostly look at their own agent (vector-field)",
     )
     parser.add_argument(
         "--pairs",
@@ -133,9 +136,11 @@ def status_summary(statuses: list[str], empty: bool) -> str:
     if empty:
         return "infeasible"
     stopped = statuses.count("time_limit")
-    if stopped:
-        return f"{stopped} stopped"
-    if "cell_bound" in statuses:
+    cells = statuses.count("cell_bound")
+    if stopped or (cells and cells < len(statuses)):
+        parts = [f"{n} {what}" for n, what in ((stopped, "stopped"), (cells, "cell bound")) if n]
+        return ", ".join(parts)
+    if cells:
         return "cell bound"
     implied = statuses.count("implied")
     return f"optimal, {implied} implied" if implied else "optimal"
@@ -201,10 +206,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"{'':>8} step {k}: area {a}, inside collision set: {later.verified_safe}")
     statuses = [st for e in cert.entries for step in e.steps for st in step.status]
     if "time_limit" in statuses:
-        print(f"directions: {statuses.count('time_limit')} of {len(statuses)} MILPs stopped at "
-              "--time-limit; their offsets are dual bounds (sound, looser). For policies that "
-              "mostly look at their own agent, --method cells may be tighter in less time "
-              "(docs/verify.md)")  # fmt: skip
+        print(f"directions: {statuses.count('time_limit')} of {len(statuses)} bounded by a MILP "
+              "stopped at its time limit (or left when the MILPs before it stopped there): "
+              "their offsets are dual bounds (sound, looser)"
+              f"{'' if args.method == 'auto' else '; --method auto adds the cell bound'}")
+    if args.method == "auto" and "cell_bound" in statuses:
+        print(f"directions: {statuses.count('cell_bound')} of {len(statuses)} bounded by the "
+              "cell bound, larger than their stopped MILP's (docs/verify.md)")  # fmt: skip
     missing = sum(w is None for e in cert.entries for step in e.steps if not step.empty
                   for w in (step.witnesses or (None,) * len(step.offsets)))  # fmt: skip
     print("max gap: the largest (witness value - offset) of the first step: how far an offset "
