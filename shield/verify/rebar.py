@@ -297,10 +297,12 @@ def cells_step(
     D: NDArray[np.float64],
     target: tuple[NDArray[np.float64], NDArray[np.float64]],
     seconds: float,
+    progress: Callable[[int], Any] | None = None,
 ) -> StepResult:
     """One step by the cell verifier (:func:`shield.verify.cells.cell_offsets`), with its
-    witnesses: a job of its own (:class:`shield.verify.scheduler.Call`)."""
-    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds)
+    witnesses: a job of its own (:class:`shield.verify.scheduler.Call`); ``progress`` as in
+    :func:`~shield.verify.cells.cell_offsets`."""
+    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds, progress=progress)
     K = len(D)
     timing = dict(seconds_milp=(res.seconds / K,) * K, seconds_wall_milp=res.seconds)
     if res.empty:
@@ -471,9 +473,8 @@ def pair_job(
             continue
         if method == "cells":
             seconds = CELLS_DEFAULT_SECONDS if time_limit is None else time_limit
-            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds))
-            if progress is not None:
-                progress(len(D))
+            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds),
+                             progress=progress, ticks=len(D))  # fmt: skip
         else:
             auto = method == "auto"
             res, gave_up = yield from _milp_step(

@@ -50,10 +50,35 @@ _MAX_TRIES = 2
 
 @dataclass(frozen=True)
 class Call:
-    """A job that runs ``fn(*args)`` (a module-level function, picklable arguments)."""
+    """A job that runs ``fn(*args)`` (a module-level function, picklable arguments).
+
+    :param progress: where the call's share of a progress bar goes (``ticks`` units in all):
+        run in this process, ``fn`` gets it as its ``progress`` keyword and reports as it goes
+        (the rest is reported at its end); run on a worker, all ``ticks`` at its end.
+    """
 
     fn: Callable[..., Any]
     args: tuple[Any, ...]
+    progress: Callable[[int], Any] | None = field(default=None, compare=False)
+    ticks: int = 0
+
+
+def _call_here(call: Call) -> Any:
+    """Run ``call`` in this process, its progress reported as it goes."""
+    if call.progress is None:
+        return call.fn(*call.args)
+    sent = 0
+
+    def tick(n: int) -> None:
+        nonlocal sent
+        n = min(int(n), call.ticks - sent)
+        if n > 0 and call.progress is not None:
+            sent += n
+            call.progress(n)
+
+    value = call.fn(*call.args, progress=tick)
+    tick(call.ticks - sent)
+    return value
 
 
 PairJob = Generator["Call | StepSearch", Any, Any]
@@ -89,7 +114,7 @@ def drive_here(job: PairJob) -> Any:
         while True:
             request = job.send(value)
             if isinstance(request, Call):
-                value = request.fn(*request.args)
+                value = _call_here(request)
             else:
                 request.run_here()
                 value = None
@@ -308,12 +333,13 @@ class _Scheduler:
                 return
             job = self.jobs[job_id]
             if self.start_here and job.k is None and not any(w.ready for w in self.workers):
-                fn, args = job.payload
-                self._finish(job_id, None, fn(*args))
+                call = job.pair.request
+                assert isinstance(call, Call)
+                self._finish(job_id, None, _call_here(call), reported=True)
                 continue
             self._send(idle.pop(0), job_id)
 
-    def _finish(self, job_id: int, pid: int | None, result: Any) -> None:
+    def _finish(self, job_id: int, pid: int | None, result: Any, reported: bool = False) -> None:
         job = self.jobs.pop(job_id, None)
         if job is None:  # a late answer of a worker that died after sending it: retried already
             return
@@ -325,6 +351,9 @@ class _Scheduler:
             self.stats.jobs += 1
         pair = job.pair
         if job.k is None:
+            call = pair.request
+            if not reported and isinstance(call, Call) and call.progress is not None:
+                call.progress(call.ticks)
             self._advance(pair, result)
             return
         search = pair.request
