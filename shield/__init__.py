@@ -36,6 +36,8 @@ _EXPORTS = {
     "OnlineChecker": "shield.runtime.online",
     "PairSets": "shield.certificate",
     "ShieldWrapper": "shield.runtime.wrapper",
+    "EVENT_CODES": "shield.runtime.infos",
+    "EVENT_NAMES": "shield.runtime.infos",
     "PairCache": "shield.verify.cache",
     "RunReport": "shield.verify.run",
     "VerifyOptions": "shield.verify.options",

@@ -52,6 +52,12 @@ step), ``uncertified_pairs``, ``outside_domain``, ``latency_us`` (the check), an
 ``shield_intervened``, ``proposed_action``, ``applied_action``, ``correction_norm``, ``event``.
 ``info[agent]["cost"]`` keeps the env's collision cost. The final info of an episode adds
 ``shield_episode`` totals (steps, interventions, certified steps, one count per event).
+
+That is the default ``info_format="nested"``. ``info_format="flat"`` writes the same facts as one
+key per field into ``info[agent]`` instead (``shield_certified``, ``shield_event`` as an integer
+code, ``shield_episode_interventions``, ...): numbers, bools and fixed-shape arrays only, the
+same keys and dtypes on every step, reset included, in both modes, for libraries that stack
+infos into tensors (:mod:`shield.runtime.infos`).
 """
 
 from __future__ import annotations
@@ -69,10 +75,11 @@ from shield.certificate import PairSets, check_policies, load_policies, open_cer
 from shield.errors import InputError
 from shield.network import ReLUNetwork
 from shield.runtime.emergency import EmergencySearch
+from shield.runtime.infos import INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
 from shield.runtime.stack import NetworkStack
 
-__all__ = ["EVENTS", "MODES", "ShieldWrapper"]
+__all__ = ["EVENTS", "INFO_FORMATS", "MODES", "ShieldWrapper"]
 
 MODES = ("flag", "shield")
 EVENTS = ("next_step_safe", "no_safe_action", "outside_domain")
@@ -103,6 +110,10 @@ class ShieldWrapper(BaseParallelWrapper):
     :param trust_start: take the start of an episode to be in X: the env's own starts are
         clipped to X (a start given in the reset options is checked against X instead). Off:
         the first measurement's noise box must lie inside X.
+    :param info_format: ``"nested"`` (default: ``info[agent]["shield"]``, a dict with ``None``
+        and string events and lists of pairs) or ``"flat"`` (``shield_*`` keys in
+        ``info[agent]``, numbers, bools and fixed-shape arrays, the same on every step; for
+        libraries that stack infos, :mod:`shield.runtime.infos`).
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -118,11 +129,17 @@ class ShieldWrapper(BaseParallelWrapper):
         assume_in_domain: bool = False,
         track_domain: bool = True,
         trust_start: bool = True,
+        info_format: str = "nested",
     ) -> None:
         super().__init__(env)
 
         if mode not in MODES:
             raise InputError("mode", f"expected one of {MODES}, got {mode!r}")
+        if info_format not in INFO_FORMATS:
+            raise InputError(
+                "info_format", f"expected one of {INFO_FORMATS}, got {info_format!r}"
+            )
+        self.info_format = info_format
         base = env.unwrapped
         self._base = base
         self._direct = env is base  # the env itself: controls go to it as an array
@@ -281,7 +298,7 @@ class ShieldWrapper(BaseParallelWrapper):
         t["collisions"] += bool(self._base.pair_collisions.any())
         self._observe()
         infos = self._annotate(infos, proposed, applied, switched, event)
-        if not self.env.agents:  # the episode ended (terminated or truncated)
+        if not self.env.agents and self.info_format == "nested":  # the episode ended
             for a in infos:
                 infos[a]["shield_episode"] = dict(t)
         return obs, rewards, terms, truncs, infos
@@ -503,6 +520,8 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
+        if self.info_format == "flat":
+            return self._annotate_flat(infos, proposed, applied, switched, event)
         if self._all_certified:
             per_agent = [[] for _ in self._agent_pairs]
         elif self._outside:  # nothing is certified outside the domain: every agent's pairs
@@ -546,6 +565,28 @@ class ShieldWrapper(BaseParallelWrapper):
                     "event": event,
                 }
         return infos
+
+
+    def _annotate_flat(self, infos, proposed, applied, switched, event):
+        """Add the flat ``shield_*`` keys (:mod:`shield.runtime.infos`) to the env's infos."""
+        n = self._system.n_agents
+        bad = np.ones(len(self._pi), dtype=bool) if self._outside else ~self._certified
+        uncertified = np.zeros((n, n), dtype=bool)
+        uncertified[self._pi, self._pj] = bad
+        uncertified[self._pj, self._pi] = bad
+        if proposed is None or self.mode != "shield":  # reset, or flag mode: no decision
+            if proposed is None:  # no actions yet
+                proposed = np.zeros((n, 2))
+            applied = proposed  # flag mode passes the actions on
+            code, flags, norms = 0, self._no_switch_list, self._zero_norms
+        else:
+            code = event_code(event)
+            flags = switched.tolist() if switched is not self._no_switch else self._no_switch_list
+            norms = np.linalg.norm(applied - proposed, axis=1).tolist()
+        return write_flat(
+            infos, self._agents, uncertified, bool(self._outside), float(self._latency_us),
+            flags, code, norms, proposed, applied, self._totals,
+        )  # fmt: skip
 
 
 def _differs(u: NDArray, proposed: NDArray) -> NDArray[np.bool_]:
