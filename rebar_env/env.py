@@ -475,6 +475,8 @@ ENVIRONMENTS: dict[str, Callable[..., RebarParallelEnv]] = {
 def _register_pettingzoo() -> None:
     import pettingzoo
 
+    if not hasattr(pettingzoo, "register"):  # PettingZoo < 1.28 has no registry (AgileRL pins
+        return  # pettingzoo<1.27): the envs are made by ``parallel_env`` and ENVIRONMENTS alone
     for name in SCENARIOS:
         eid = env_id(name)
         if eid not in pettingzoo.parallel_registry:
