@@ -21,6 +21,7 @@ key                                 type           meaning
 ``shield_proposed_action``          float ``(2,)`` the action the learner gave
 ``shield_applied_action``           float ``(2,)`` the action the wrapper passed to the env
 ``shield_episode_<total>``          int            the episode's running totals (below)
+``shield_last_episode_<total>``     int            the previous episode's totals (below)
 ==================================  =============  =============================================
 
 The totals (:data:`EPISODE_TOTALS`: steps, interventions, agent_interventions, certified_steps,
@@ -29,6 +30,10 @@ one count per event, collisions) are the episode's so far on every step (zero at
 final step of an episode (where those libraries look, e.g. an RLlib callback's
 ``on_episode_end`` or the last infos of a rollout) holds the episode's totals; they are the
 values the nested form puts in ``info[agent]["shield_episode"]`` on the final step.
+``shield_last_episode_<total>`` holds the totals of the episode before the last reset (zeros
+until one had a step), on every step: vector envs that reset a finished env at once and return
+the reset's infos in place of the final ones (AgileRL's) still hand over the finished episode's
+totals, in the reset's infos.
 
 At reset, and on every step in ``flag`` mode, no decision is taken: the event is
 ``"no_decision"`` (code 0), ``shield_intervened`` is False and the correction 0; at reset both
@@ -112,6 +117,8 @@ def flat_info_spec(n_agents: int) -> dict[str, tuple[type, tuple[int, ...]]]:
     }
     for name in EPISODE_TOTALS:
         spec[f"shield_episode_{name}"] = (int, ())
+    for name in EPISODE_TOTALS:
+        spec[f"shield_last_episode_{name}"] = (int, ())
     return spec
 
 
@@ -127,6 +134,7 @@ def write_flat(
     proposed: NDArray[np.float64],
     applied: NDArray[np.float64],
     totals: dict[str, int],
+    last_totals: dict[str, int],
 ) -> dict[str, dict[str, Any]]:
     """Write the flat keys into ``infos`` (in place, and returned); fresh arrays every step.
 
@@ -134,9 +142,13 @@ def write_flat(
         uncertified (symmetric, False on the diagonal).
     :param proposed: ``(N, 2)``; ``applied`` likewise.
     :param totals: the episode's running totals by :data:`EPISODE_TOTALS` name.
+    :param last_totals: the previous episode's totals, likewise.
     """
     counts = uncertified.sum(axis=1).tolist()
     episode = {f"shield_episode_{name}": int(totals[name]) for name in EPISODE_TOTALS}
+    episode.update(
+        {f"shield_last_episode_{name}": int(last_totals[name]) for name in EPISODE_TOTALS}
+    )
     for k, a in enumerate(agents):
         info = infos.get(a)
         if info is None:

@@ -75,7 +75,7 @@ from shield.certificate import PairSets, check_policies, load_policies, open_cer
 from shield.errors import InputError
 from shield.network import ReLUNetwork
 from shield.runtime.emergency import EmergencySearch
-from shield.runtime.infos import INFO_FORMATS, event_code, write_flat
+from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
 from shield.runtime.stack import NetworkStack
 
@@ -220,12 +220,15 @@ class ShieldWrapper(BaseParallelWrapper):
             self._predict_hits.steps, self._predict_hits.n_facets,
         )  # fmt: skip
         self._totals: dict[str, float] = {}
+        self._last_totals: dict[str, float] = dict.fromkeys(EPISODE_TOTALS, 0)
         self._certified: NDArray[np.bool_] | None = None  # per pair, for the current state
         self._outside = False
 
     # -- PettingZoo API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
+        if self._totals.get("steps"):  # the episode before this reset, for the flat form
+            self._last_totals = dict(self._totals)
         self._totals = {
             "steps": 0,
             "interventions": 0,
@@ -585,7 +588,7 @@ class ShieldWrapper(BaseParallelWrapper):
             norms = np.linalg.norm(applied - proposed, axis=1).tolist()
         return write_flat(
             infos, self._agents, uncertified, bool(self._outside), float(self._latency_us),
-            flags, code, norms, proposed, applied, self._totals,
+            flags, code, norms, proposed, applied, self._totals, self._last_totals,
         )  # fmt: skip
 
 

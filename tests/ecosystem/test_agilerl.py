@@ -3,7 +3,8 @@
 ``agilerl.utils.utils.make_multi_agent_vect_envs`` (an ``AsyncPettingZooVecEnv``: two envs in
 worker processes, infos stacked into arrays per key) and an untrained ``IPPO`` choosing the
 actions. AgileRL resets a finished env inside its worker and returns the reset's infos in place
-of the final ones, so the running totals are seen to fall back to zero there. Skipped where
+of the final ones, so the running totals are seen to fall back to zero there, and the reset's
+``shield_last_episode_*`` hold the finished episode's totals. Skipped where
 ``agilerl`` is not installed (see the README: it pins ``pettingzoo<1.27``).
 """
 
@@ -59,3 +60,6 @@ def test_agilerl_vector_env_and_ippo_roll_out(si_certificate, variant):
             assert len(starts) > 1, "AgileRL returns the reset's infos at an episode end"
             for begin, end in zip(starts, [*starts[1:], len(steps)], strict=True):
                 check_infos(variant, steps[begin:end])  # the totals count the episode's steps
+                if begin:  # the final infos were replaced: the reset's carry the totals
+                    last = steps[begin]["shield_last_episode_steps"]
+                    assert last == steps[begin - 1]["shield_episode_steps"] + 1

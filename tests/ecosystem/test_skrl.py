@@ -54,7 +54,8 @@ def test_skrl_wrapper_and_ippo_train_a_few_rollouts(si_certificate, variant):
     spaces = {"observation_space": None, "action_space": None, "device": env.device}
     models = {}
     for a in agents:
-        spaces.update(observation_space=env.observation_spaces[a], action_space=env.action_spaces[a])
+        spaces["observation_space"] = env.observation_spaces[a]
+        spaces["action_space"] = env.action_spaces[a]
         models[a] = {
             "policy": gaussian_model(**spaces, network=NET, output="ACTIONS"),
             "value": deterministic_model(**spaces, network=NET, output="ONE"),

@@ -140,6 +140,22 @@ def test_flat_infos_say_what_the_nested_ones_say(si_certificate, mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
+def test_the_reset_after_an_episode_carries_its_totals(si_certificate, mode):
+    env = ShieldWrapper(
+        rebar_env.parallel_env("rvo-pair-si", max_steps=15), si_certificate, mode,
+        info_format="flat",
+    )  # fmt: skip
+    episodes = _episodes(env, 4, seed=30)
+    for a in env.possible_agents:
+        assert all(v == 0 for k, v in episodes[0][0][a].items() if "last_episode" in k)
+        for before, after in zip(episodes, episodes[1:], strict=False):
+            for name in EPISODE_TOTALS:
+                final = before[-1][a][f"shield_episode_{name}"]
+                assert all(s[a][f"shield_last_episode_{name}"] == final for s in after), name
+            assert after[0][a]["shield_last_episode_steps"] == len(before) - 1 > 0
+
+
+@pytest.mark.parametrize("mode", MODES)
 def test_flat_wrapper_passes_parallel_api_test(si_certificate, mode):
     parallel_api_test(
         ShieldWrapper(
