@@ -192,6 +192,8 @@ def test_scenario_instance_and_measurement_option():
 def test_registries_and_factories():
     assert set(rebar_env.ENV_IDS) == set(SCENARIOS)
     assert rebar_env.ENV_IDS["rvo-pair-si"] == "rebar/RvoPairSI-v0"
+    if not hasattr(pettingzoo, "register"):  # PettingZoo < 1.28 (AgileRL's pin)
+        pytest.skip(f"PettingZoo {pettingzoo.__version__} has no registry")
     for eid in rebar_env.ENVIRONMENTS:
         assert eid in pettingzoo.parallel_registry and eid in pettingzoo.aec_registry
     env = pettingzoo.make("parallel", "rebar/CircleSwap-v0", n_agents=6)
