@@ -2,7 +2,8 @@
 
 The collision set of a pair of agents, the RBPOAs the verifier computes and the uncertainty boxes
 of the online check are all 2-D convex polygons. This module holds the one representation they
-share, with exact (floating point) vertex enumeration, area and containment.
+share, with vertex enumeration in O(m log m) (a sweep over the half-planes sorted by angle),
+area and containment.
 """
 
 from __future__ import annotations
@@ -170,31 +171,92 @@ def _convex_hull(points: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _halfplane_vertices(H: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Vertices of ``{H p <= d}`` by pairwise line intersection (m is small: tens of facets).
+    """Vertices of ``{H p <= d}``: sort the half-planes by angle, then one sweep with a deque
+    (the classic half-plane intersection), ``O(m log m)`` time and ``O(m)`` memory.
 
     Returns an empty array when the set is empty or unbounded.
+
+    A half-plane is dropped only when a vertex of the others lies outside it by more than a
+    tolerance (``1e-9`` of the scale of the data), so rounding can only keep a near-redundant
+    line, which adds a vertex within that tolerance of the true polygon; it never drops a true
+    vertex (``contains_polygon`` tests the vertices, so a lost vertex would be unsound).
     """
-    m = H.shape[0]
-    i, j = np.triu_indices(m, k=1)
-    det = H[i, 0] * H[j, 1] - H[i, 1] * H[j, 0]
-    ok = np.abs(det) > 1e-12
-    i, j, det = i[ok], j[ok], det[ok]
-    px = (d[i] * H[j, 1] - H[i, 1] * d[j]) / det
-    py = (H[i, 0] * d[j] - d[i] * H[j, 0]) / det
-    pts = np.stack([px, py], axis=1)
-    scale = 1e-9 * max(1.0, float(np.max(np.abs(d))))
-    inside = np.all(pts @ H.T <= d + scale, axis=1)
-    pts = pts[inside]
-    if pts.shape[0] < 3:
-        return np.zeros((0, 2))
+    norms = np.linalg.norm(H, axis=1)
+    n = H / norms[:, None]
+    e = d / norms
     # Unbounded check: some direction with H c <= 0 for all rows means a recession direction.
-    normals = H / np.linalg.norm(H, axis=1, keepdims=True)
-    angles = np.sort(np.arctan2(normals[:, 1], normals[:, 0]))
-    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+    angles = np.arctan2(n[:, 1], n[:, 0])
+    order = np.argsort(angles, kind="stable")
+    ang = angles[order]
+    gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
     if np.max(gaps) >= np.pi - 1e-12:
         return np.zeros((0, 2))
-    # Several lines through one vertex give copies of it that differ by rounding (1e-16); merge
-    # them first, or the hull's collinearity test can drop a true vertex next to a copy.
-    snap = 1e-12 * max(1.0, float(np.max(np.abs(pts))))
-    pts = np.round(pts / snap) * snap
-    return _convex_hull(pts)
+    n, e = n[order], e[order]
+    # Of (near-)parallel rows keep the tightest (a parallel pair has no vertex of its own).
+    start = np.concatenate([[True], np.diff(ang) > 1e-12])
+    group = np.cumsum(start) - 1
+    if group[-1] > 0 and ang[-1] - ang[0] >= 2 * np.pi - 1e-12:
+        group[group == group[-1]] = 0  # the last group wraps around to the first (at -pi/pi)
+    pick = np.lexsort((e, group))  # by group, then by offset: the first of each is the tightest
+    firsts = pick[np.concatenate([[True], np.diff(group[pick]) > 0])]
+    firsts = firsts[np.argsort(group[firsts])]
+    n, e = n[firsts], e[firsts]
+    m = len(e)
+    if m < 3:
+        return np.zeros((0, 2))
+    tol = 1e-9 * max(1.0, float(np.max(np.abs(e))))
+    nx, ny = n[:, 0].tolist(), n[:, 1].tolist()
+    ee = e.tolist()
+
+    def meet(a: int, b: int) -> tuple[float, float] | None:
+        det = nx[a] * ny[b] - ny[a] * nx[b]
+        if det <= 1e-12:  # parallel, or an angle of pi or more: no vertex between them
+            return None
+        return ((ee[a] * ny[b] - ny[a] * ee[b]) / det, (nx[a] * ee[b] - ee[a] * nx[b]) / det)
+
+    def outside(k: int, p: tuple[float, float] | None) -> bool:
+        return p is None or nx[k] * p[0] + ny[k] * p[1] > ee[k] + tol
+
+    dq: list[int] = [0] * m
+    pts: list[tuple[float, float] | None] = [None] * m  # pts[t]: meet(dq[t], dq[t + 1])
+    lo, hi = 0, -1
+    for k in range(m):
+        while hi - lo >= 1 and outside(k, pts[hi - 1]):
+            hi -= 1
+        while hi - lo >= 1 and outside(k, pts[lo]):
+            lo += 1
+        hi += 1
+        dq[hi] = k
+        if hi > lo:
+            pts[hi - 1] = meet(dq[hi - 1], k)
+            if pts[hi - 1] is None:  # the new line turns by pi or more: the set is empty
+                return np.zeros((0, 2))
+    while hi - lo >= 2 and outside(dq[lo], pts[hi - 1]):
+        hi -= 1
+    while hi - lo >= 2 and outside(dq[hi], pts[lo]):
+        lo += 1
+    if hi - lo < 2:
+        return np.zeros((0, 2))
+    last = meet(dq[hi], dq[lo])
+    if last is None:
+        return np.zeros((0, 2))
+    verts = np.array([p for p in pts[lo:hi]] + [last], dtype=np.float64)
+    # The sweep tests each vertex only against the lines it meets on its way; check the result
+    # against every line in O(m log m): the kept lines, in angle order, must bound a convex
+    # cycle (every edge of non-negative length), and then the vertex farthest along a normal n_k
+    # is the one between the two kept edges whose angles bracket n_k's, which must satisfy row k.
+    kept = np.array(dq[lo : hi + 1])
+    ka = np.arctan2(n[kept, 1], n[kept, 0])
+    ka[0] -= 2 * np.pi if ka[0] > ka[-1] else 0.0  # a wrapped first group (angle near +pi)
+    tangent = np.stack([-n[kept, 1], n[kept, 0]], axis=1)
+    if np.any(np.einsum("ij,ij->i", verts - np.roll(verts, 1, axis=0), tangent) < -10 * tol):
+        return np.zeros((0, 2))
+    theta = np.arctan2(n[:, 1], n[:, 0])
+    far = (np.searchsorted(ka, theta, side="right") - 1) % len(verts)
+    far2 = (np.searchsorted(ka, theta - 2 * np.pi, side="right") - 1) % len(verts)
+    for idx in (far, far2):
+        if np.any(np.einsum("ij,ij->i", verts[idx], n) > e + 10 * tol):
+            return np.zeros((0, 2))
+    snap = 1e-12 * max(1.0, float(np.max(np.abs(verts))))
+    verts = np.round(verts / snap) * snap
+    return _convex_hull(verts)
