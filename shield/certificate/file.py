@@ -18,7 +18,13 @@ from rebar_env.files import atomic_write
 from rebar_env.system import MultiAgentSystem
 from shield.certificate.entries import PairEntry, PairSets, PolicyRecord
 from shield.certificate.rbpoa import MARGIN_RULE
-from shield.certificate.schema import field_error, finite_matrix, need_field
+from shield.certificate.schema import (
+    MAX_AGENTS,
+    MAX_DIRECTIONS,
+    field_error,
+    finite_matrix,
+    need_field,
+)
 from shield.certificate.witness import audit_witnesses
 from shield.errors import InputError
 from shield.network import ReLUNetwork, load_network
@@ -78,7 +84,13 @@ class Certificate:
                 ch not in "0123456789abcdef" for ch in sha
             ):
                 raise field_error(f"field policies[{a}].sha256 is not a sha256 hex digest")
+        if system.n_agents > MAX_AGENTS:
+            raise field_error(f"field 'system' has {system.n_agents} agents, at most {MAX_AGENTS}")
         object.__setattr__(self, "directions", finite_matrix(self.directions, "'directions'", 2))
+        if len(self.directions) > MAX_DIRECTIONS:
+            raise field_error(
+                f"field 'directions' has {len(self.directions)} rows, at most {MAX_DIRECTIONS}"
+            )
         object.__setattr__(self, "options", dict(self.options))
         order = {p: k for k, p in enumerate(system.pairs)}
         seen: set[tuple[int, int]] = set()
@@ -194,7 +206,12 @@ class Certificate:
             if path is not None and not isinstance(path, str):
                 raise field_error(f"field policies[{a}].path should be a string or null")
             records.append(PolicyRecord(a, path, sha))
-        directions = finite_matrix(need_field(data, "directions", "", list), "'directions'", 2)
+        raw_dirs = need_field(data, "directions", "", list)
+        if len(raw_dirs) > MAX_DIRECTIONS:
+            raise field_error(
+                f"field 'directions' has {len(raw_dirs)} rows, at most {MAX_DIRECTIONS}"
+            )
+        directions = finite_matrix(raw_dirs, "'directions'", 2)
         options = need_field(data, "options", "", dict)
         entries = [
             PairEntry.from_dict(pair, f"pairs[{p}].", system)

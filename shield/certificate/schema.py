@@ -7,7 +7,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["field_error", "finite_matrix", "is_number", "need_field"]
+__all__ = [
+    "MAX_AGENTS",
+    "MAX_DIRECTIONS",
+    "field_error",
+    "finite_matrix",
+    "is_number",
+    "need_field",
+]
+
+MAX_DIRECTIONS = 10_000
+"""The most directions a run may use and a certificate may hold (``rebar verify --directions``):
+the polygon of a step is O(K log K) work, the MILPs K per step; a certificate asking for more is
+refused before any work."""
+MAX_AGENTS = 256
+"""The most agents a run may verify and a certificate may hold (N (N - 1) / 2 pairs: 32,640)."""
 
 
 def field_error(message: str) -> ValueError:

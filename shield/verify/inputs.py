@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rebar_env.system import MultiAgentSystem
+from shield.certificate.schema import MAX_AGENTS, MAX_DIRECTIONS
 from shield.errors import InputError
 from shield.network import ReLUNetwork
 
@@ -35,6 +36,10 @@ def check_networks(system: MultiAgentSystem, networks: Sequence[ReLUNetwork]) ->
 
     :raises InputError: field ``networks``, naming the agent and its file.
     """
+    if system.n_agents > MAX_AGENTS:
+        raise InputError(
+            "networks", f"at most {MAX_AGENTS} agents, the system has {system.n_agents}"
+        )
     if len(networks) != system.n_agents:
         raise InputError(
             "networks", f"need one policy per agent ({system.n_agents}), got {len(networks)}"
@@ -71,7 +76,8 @@ def check_pair_networks(
 
 
 def check_directions(directions: ArrayLike) -> NDArray[np.float64]:
-    """A finite ``(K >= 3, 2)`` float64 array of non-zero directions.
+    """A finite ``(K, 2)`` float64 array of non-zero directions, ``3 <= K <= MAX_DIRECTIONS``
+    (10,000).
 
     :raises InputError: field ``directions``.
     """
@@ -81,6 +87,8 @@ def check_directions(directions: ArrayLike) -> NDArray[np.float64]:
         raise InputError("directions", "not a numeric array") from None
     if D.ndim != 2 or D.shape[1] != 2 or D.shape[0] < 3 or not np.all(np.isfinite(D)):
         raise InputError("directions", f"expected a finite (K >= 3, 2) array, got shape {D.shape}")
+    if D.shape[0] > MAX_DIRECTIONS:
+        raise InputError("directions", f"at most {MAX_DIRECTIONS}, got {D.shape[0]}")
     if np.any(np.linalg.norm(D, axis=1) == 0):
         raise InputError("directions", "a direction is zero")
     return D

@@ -107,3 +107,19 @@ def test_verify_reports_stopped_milps(tmp_path, reference, capsys):
     assert f"{n} stopped" in row
     assert f"directions: {n} of 4 bounded by a MILP stopped at its time limit" in text
     assert "--method auto adds the cell bound" in text
+
+
+@pytest.mark.parametrize(
+    ("args", "flag"),
+    [(["--directions", "10000000"], "--directions"), (["--directions", "2"], "--directions"),
+     (["--n-agents", "100000"], "--n-agents")],
+)  # fmt: skip
+def test_verify_limits_before_any_work(tmp_path, capsys, args, flag):
+    """The documented maxima (10,000 directions, 256 agents) are checked before a scenario is
+    built or a policy read: the policy files here do not even exist."""
+    out = tmp_path / "c.json"
+    rc = main(["verify", "--scenario", "circle-swap", "--policies", "nope_0.npz", "nope_1.npz",
+               *args, "--out", str(out)])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith(f"rebar verify: error: {flag}:") and "\n" not in err
+    assert not out.exists()

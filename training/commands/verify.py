@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--directions",
         type=int,
         default=40,
-        help="number of facet directions, evenly spaced from (1, 0) (default 40)",
+        help="number of facet directions, evenly spaced from (1, 0) (default 40, at most 10000)",
     )
     parser.add_argument("--steps", type=int, default=1, help="backward steps tau (default 1)")
     parser.add_argument(
@@ -150,10 +150,17 @@ def run(args: argparse.Namespace) -> int:
     """Verify, print a per-pair table, write the certificate (rewritten after every pair)."""
     from rebar_env.geometry import unit_directions
     from rebar_env.scenarios import make_scenario
+    from shield.certificate.schema import MAX_AGENTS, MAX_DIRECTIONS
     from shield.errors import ResumeError
     from shield.network import load_network
     from shield.verify import PairCache, VerifyOptions, parse_pairs, run_verification
 
+    # the limits first, before any work (a scenario of 10^6 agents or 10^7 directions)
+    if not 3 <= args.directions <= MAX_DIRECTIONS:
+        raise ValueError(f"--directions: need 3 to {MAX_DIRECTIONS}, got {args.directions}")
+    for what, n in (("--n-agents", args.n_agents), ("--policies", len(args.policies))):
+        if n is not None and n > MAX_AGENTS:
+            raise ValueError(f"{what}: at most {MAX_AGENTS} agents, got {n}")
     if args.backend != "ray" and args.address is not None:
         raise ValueError("--address: only with --backend ray")
     if args.no_cache and args.cache is not None:
