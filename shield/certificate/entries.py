@@ -13,7 +13,12 @@ from numpy.typing import NDArray
 
 from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
-from shield.certificate.rbpoa import STATUSES, polygon_from_offsets, step_verified_safe
+from shield.certificate.rbpoa import (
+    STATUS_INFEASIBLE,
+    STATUSES,
+    polygon_from_offsets,
+    step_verified_safe,
+)
 from shield.certificate.schema import field_error, finite_matrix, is_number, need_field
 from shield.certificate.witness import Witness
 
@@ -186,6 +191,18 @@ class StepEntry:
         bad = [st for st in status if st not in STATUSES]
         if bad:
             raise field_error(f"field {where}status has unknown value {bad[0]!r}")
+        # an empty step is one whose every MILP was infeasible, and only such a step has one
+        other = [st for st in status if st != STATUS_INFEASIBLE]
+        if empty and other:
+            raise field_error(
+                f"field {where}empty is true but status has {other[0]!r} (every direction of an "
+                "empty step is infeasible)"
+            )
+        if not empty and STATUS_INFEASIBLE in status:
+            raise field_error(
+                f"field {where}status has 'infeasible' but empty is false (an infeasible MILP "
+                "means the set is empty)"
+            )
         if safe != step_verified_safe(collision, D, offsets, empty):
             raise field_error(f"field {where}verified_safe disagrees with the polygon containment")
         profile = step.get("profile")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -100,6 +101,19 @@ class Certificate:
             if entry.agents in seen:
                 raise field_error(f"field pairs[{p}].agents repeats pair {list(entry.agents)}")
             seen.add(entry.agents)
+        n_steps = self.options.get("steps")
+        for p, entry in enumerate(self.entries):
+            if n_steps is not None and len(entry.steps) != n_steps:
+                raise field_error(
+                    f"field pairs[{p}].steps has {len(entry.steps)} steps, options.steps says "
+                    f"{n_steps}"
+                )
+            for s, step in enumerate(entry.steps):
+                if not np.array_equal(step.directions, self.directions):
+                    raise field_error(
+                        f"field pairs[{p}].steps[{s}].directions differ from the top-level "
+                        "'directions'"
+                    )
         ordered = tuple(sorted(self.entries, key=lambda e: order[e.agents]))
         object.__setattr__(self, "entries", ordered)
         object.__setattr__(self, "base_dir", Path(self.base_dir))
@@ -202,9 +216,13 @@ class Certificate:
         records = []
         for a, pol in enumerate(policies):
             sha = need_field(pol, "sha256", f"policies[{a}].", str)
-            path = pol.get("path")
+            if "path" not in pol:
+                raise field_error(f"missing field policies[{a}].path (a string, or null)")
+            path = pol["path"]
             if path is not None and not isinstance(path, str):
                 raise field_error(f"field policies[{a}].path should be a string or null")
+            if pol.get("agent", a) != a or isinstance(pol.get("agent"), bool):
+                raise field_error(f"field policies[{a}].agent should be {a}")
             records.append(PolicyRecord(a, path, sha))
         raw_dirs = need_field(data, "directions", "", list)
         if len(raw_dirs) > MAX_DIRECTIONS:
@@ -213,6 +231,7 @@ class Certificate:
             )
         directions = finite_matrix(raw_dirs, "'directions'", 2)
         options = need_field(data, "options", "", dict)
+        _check_options(options)
         entries = [
             PairEntry.from_dict(pair, f"pairs[{p}].", system)
             for p, pair in enumerate(need_field(data, "pairs", "", list))
@@ -229,7 +248,32 @@ class Certificate:
             raise field_error(
                 "field 'verified_safe' is true but not every pair is present and safe"
             )
+        if need_field(data, "complete", "", bool) != cert.complete:
+            raise field_error(
+                f"field 'complete' is {data['complete']} but {len(cert.entries)} of the "
+                f"{len(system.pairs)} pairs are present"
+            )
         return cert
+
+
+def _check_options(options: dict[str, Any]) -> None:
+    """The options of a certificate: JSON values with no NaN or infinity anywhere, ``steps`` a
+    whole number >= 1 (the steps of every pair, checked by :class:`Certificate`)."""
+    steps = need_field(options, "steps", "options.", int)
+    if steps < 1:
+        raise field_error(f"field options.steps should be >= 1, got {steps}")
+
+    def walk(value: Any, where: str) -> None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise field_error(f"field {where} is {value} (options are finite)")
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{where}.{k}")
+        elif isinstance(value, list):
+            for k, v in enumerate(value):
+                walk(v, f"{where}[{k}]")
+
+    walk(options, "options")
 
 
 def build_certificate(
@@ -311,14 +355,46 @@ def load_certificate(path: str | os.PathLike) -> Certificate:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"certificate file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not a JSON certificate ({err})") from None
+    data = read_json(path, "certificate")
     try:
         return Certificate.from_dict(data, source=path)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > 30:  # a count or an index, never 10^30
+        raise ValueError(f"the integer {text[:12]}... has {len(text)} digits")
+    return int(text)
+
+
+def read_json(path: str | os.PathLike, what: str) -> Any:
+    """The parsed JSON of a file that is not trusted: UTF-8 only, no ``NaN``/``Infinity``,
+    integers of at most 30 digits, nesting that fits Python's recursion limit.
+
+    :param path: the file.
+    :param what: what it should be, for the message (``"certificate"``).
+    :raises ValueError: ``"<path>: not a JSON <what> (<reason>)"``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+        return json.loads(text, parse_constant=_no_constant, parse_int=_bounded_int)
+    except UnicodeDecodeError as err:
+        reason = f"not UTF-8 text at byte {err.start}"
+    except json.JSONDecodeError as err:
+        reason = str(err)
+    except RecursionError:
+        reason = "nested too deeply"
+    except ValueError as err:  # _no_constant, _bounded_int
+        reason = str(err)
+    except IsADirectoryError:
+        reason = "a directory"
+    raise ValueError(f"{path}: not a JSON {what} ({reason})")
 
 
 def open_certificate(
