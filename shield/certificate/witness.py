@@ -28,7 +28,14 @@ from rebar_env.system import MultiAgentSystem
 from shield.certificate.schema import field_error, finite_matrix, is_number
 from shield.network import ReLUNetwork
 
-__all__ = ["Witness", "audit_witnesses", "is_member", "step_target", "witness_value"]
+__all__ = [
+    "Witness",
+    "audit_witnesses",
+    "falsify_empty",
+    "is_member",
+    "step_target",
+    "witness_value",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,3 +180,75 @@ def audit_witnesses(cert: Any, networks: Sequence[ReLUNetwork]) -> None:
                         "the target): the certificate does not hold for these policies"
                     )
             previous = step
+
+
+def falsify_empty(
+    cert: Any, networks: Sequence[ReLUNetwork], samples: int = 2048, seed: int = 0
+) -> None:
+    """Cross-check every ``empty`` step of a certificate by a quick seeded falsification sample.
+
+    An empty step has no witness to check, so an ``empty: true`` written into a file would
+    otherwise be trusted. For each empty step whose target is bounded (the collision set, or a
+    previous step's RBPOA; a step after an empty one is empty by construction), ``samples`` true
+    joint states are drawn in X, three quarters of them with ``p_j - p_i`` in the target's
+    bounding box grown by the pair's one-step reach, measured with the system's noise and
+    stepped with the real policies; a sample that reaches the target disproves the step. Finding
+    none proves nothing (the step stays as sound as the verifier made it): the sample only
+    catches a flipped flag.
+
+    :param cert: a :class:`~shield.certificate.file.Certificate`.
+    :param networks: its policies (hash-checked by the caller).
+    :param samples: states per empty step.
+    :param seed: the seed of the sample (the same certificate gives the same verdict).
+    :raises ValueError: naming the pair and step of an empty step that a sample reaches.
+    """
+    from rebar_env.geometry import Polygon
+
+    system = cert.system
+    nsid = bool(cert.options.get("next_state_in_domain", False))
+    lo, hi = system.x_low, system.x_high
+    for entry in cert.entries:
+        i, j = entry.agents
+        previous = None
+        for s, step in enumerate(entry.steps):
+            if not step.empty or (previous is not None and previous.empty):
+                previous = step
+                continue
+            target = system.collision if previous is None else previous.polygon
+            previous = step
+            if target is None:  # an unbounded previous RBPOA: no box to sample near
+                continue
+            rng = np.random.default_rng([seed, i, j, s])
+            x = rng.uniform(lo, hi, size=(samples, system.n_agents, system.state_dim))
+            reach = _reach(system, i) + _reach(system, j)
+            v = target.vertices
+            near = (3 * samples) // 4
+            delta = rng.uniform(v.min(axis=0) - reach, v.max(axis=0) + reach, size=(near, 2))
+            x[:near, j, :2] = np.clip(x[:near, i, :2] + delta, lo[j, :2], hi[j, :2])
+            shared = system.measurement == "shared"
+            ys = [system.measure(x, rng)] * 2 if shared else [system.measure(x, rng) for _ in "ij"]
+            u = np.zeros((samples, system.n_agents, system.control_dim))
+            for y, a in zip(ys, (i, j), strict=True):
+                flat = y.reshape(samples, -1).astype(np.float32).astype(np.float64)
+                u[:, a] = networks[a](flat)
+            nxt = system.step(x, u)
+            hit = Polygon.contains(target, nxt[:, j, :2] - nxt[:, i, :2])
+            if nsid:
+                hit &= np.all((nxt[:, [i, j]] >= lo[[i, j]]) & (nxt[:, [i, j]] <= hi[[i, j]]),
+                              axis=(1, 2))  # fmt: skip
+            if np.any(hit):
+                raise field_error(
+                    f"pair {entry.agents} step {s + 1} is marked empty, but a sampled state "
+                    f"(sample {int(np.argmax(hit))} of {samples}, seed {seed}) reaches its target "
+                    "with these policies: the certificate does not hold"
+                )
+
+
+def _reach(system: MultiAgentSystem, agent: int) -> NDArray[np.float64]:
+    """A bound on ``|p' - p|`` per axis of ``agent`` over X and U (interval arithmetic)."""
+    M = np.hstack([system.A[agent] - np.eye(system.state_dim), system.B[agent]])[:2]
+    lo = np.concatenate([system.x_low[agent], system.u_low[agent]])
+    hi = np.concatenate([system.x_high[agent], system.u_high[agent]])
+    top = np.maximum(M, 0) @ hi + np.minimum(M, 0) @ lo + system.c[agent][:2]
+    bot = np.maximum(M, 0) @ lo + np.minimum(M, 0) @ hi + system.c[agent][:2]
+    return np.maximum(np.abs(top), np.abs(bot))
