@@ -6,7 +6,7 @@ line flag: the ``rebar`` CLI maps fields to its flags when it prints the message
 
 from __future__ import annotations
 
-__all__ = ["InputError", "MissingExtraError", "ResumeError", "VerificationError"]
+__all__ = ["InputError", "MissingExtraError", "ResumeError", "VerificationError", "WorkerError"]
 
 
 class InputError(ValueError):
@@ -40,6 +40,12 @@ class ResumeError(InputError):
 
 class VerificationError(RuntimeError):
     """HiGHS ended a MILP in a state that gives no sound answer (error, unknown, unbounded...)."""
+
+
+class WorkerError(RuntimeError):
+    """A worker process of a run failed in a way a retry does not mend: a job killed two workers
+    (out of memory, killed from outside), or a worker imported another version of the verifier.
+    The ``rebar`` CLI prints the message (one line, exit code 2); the finished pairs are kept."""
 
 
 class MissingExtraError(ImportError):

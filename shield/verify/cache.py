@@ -12,14 +12,23 @@ The source files are not listed by hand: :func:`verifier_sources` reads the impo
 the verifier (those inside functions too) and follows them through the ``shield`` and
 ``rebar_env`` packages, package ``__init__`` files included, so a module added to the verifier
 joins the key by being imported.
+
+Entries are authenticated: each file carries an HMAC-SHA256 of its key fields and its pair
+entry under a random per-user key kept beside them (``<root>/key``, created ``0600``). The key
+hash alone is public (anyone can recompute it), so without the MAC an edited offset would be
+read back as a result; with it, an edited entry, or one copied from another cache, is a miss
+and is recomputed.
 """
 
 from __future__ import annotations
 
 import ast
 import hashlib
+import hmac
 import json
 import os
+import secrets
+import stat
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -208,8 +217,9 @@ class PairCache:
 
     Every file holds the key's fields in the clear (what was verified: system hash, agents,
     policy hashes, directions, options) and the certificate's pair entry. Files are written
-    atomically; a file that does not parse, or whose fields do not hash to its name, or whose
-    entry is not for the pair asked for, is a miss (and is overwritten by the next result).
+    atomically; a file that does not parse, whose fields do not hash to its name, whose MAC
+    (module docstring) does not verify under this cache's key, or whose entry is not for the
+    pair asked for, is a miss (and is overwritten by the next result).
 
     :param root: the cache folder (default :func:`default_cache_dir`).
     """
@@ -218,6 +228,38 @@ class PairCache:
         self.root = Path(root) if root is not None else default_cache_dir()
         if self.root.exists() and not self.root.is_dir():
             raise ValueError(f"cache: {self.root} exists and is not a folder")
+        self._key: bytes | None = None
+
+    def _secret(self) -> bytes:
+        """The MAC key ``<root>/key``: 32 random bytes, created ``0600`` on first use; a key file
+        another user owns or others may read or write is refused (its MACs prove nothing)."""
+        if self._key is not None:
+            return self._key
+        path = self.root / "key"
+        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            pass
+        else:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(secrets.token_bytes(32))
+        info = os.stat(path)
+        if info.st_uid != os.getuid() or info.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise ValueError(
+                f"cache: key file {path} is not private to this user (mode "
+                f"{stat.S_IMODE(info.st_mode):o}); delete it (the cache is then recomputed)"
+            )
+        key = path.read_bytes()
+        if len(key) != 32:
+            raise ValueError(f"cache: key file {path} is damaged; delete it")
+        self._key = key
+        return key
+
+    def _mac(self, fields: dict[str, Any], pair: dict[str, Any]) -> str:
+        blob = json.dumps({"key_fields": fields, "pair": pair}, sort_keys=True,
+                          separators=(",", ":"), allow_nan=False)  # fmt: skip
+        return hmac.new(self._secret(), blob.encode(), hashlib.sha256).hexdigest()
 
     def path(self, key: str) -> Path:
         """The file of ``key``."""
@@ -234,7 +276,7 @@ class PairCache:
         path = self.path(key)
         try:
             data = json.loads(path.read_text())
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             return None
         if (
             not isinstance(data, dict)
@@ -244,8 +286,15 @@ class PairCache:
             or hash_fields(data["key_fields"]) != key
             or not isinstance(data.get("pair"), dict)
             or data["pair"].get("agents") != [int(agents[0]), int(agents[1])]
+            or not isinstance(data.get("mac"), str)
         ):
             return None
+        try:
+            mac = self._mac(data["key_fields"], data["pair"])
+        except (TypeError, ValueError):
+            return None
+        if not hmac.compare_digest(mac, data["mac"]):
+            return None  # edited, or written under another key: a miss
         return data["pair"]
 
     def put(self, key: str, fields: dict[str, Any], entry: PairEntry) -> Path:
@@ -260,6 +309,7 @@ class PairCache:
         path = self.path(key)
         data = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "key": key,
                 "key_fields": fields, "pair": entry.to_dict()}  # fmt: skip
+        data["mac"] = self._mac(fields, data["pair"])
 
         def write(tmp: str) -> None:
             with open(tmp, "w") as fh:

@@ -19,9 +19,10 @@ model is sent once per worker) and its own ``Highs`` (HiGHS's thread scheduler i
 process: ``threads`` is never changed). Every MILP starts from the best point any worker has found
 for its step (:class:`~shield.verify.search.StepSearch`).
 
-Workers ignore SIGINT (the parent decides, and terminates them) and exit when their parent dies.
-A worker that dies (killed, out of memory) is replaced and its job is given to another worker; a
-job that kills two workers stops the run (:class:`RuntimeError` naming the pair). Offsets are dual
+Workers ignore SIGINT (the parent decides, and terminates them) and die with their parent (the
+kernel's ``PR_SET_PDEATHSIG`` on Linux, a ``getppid`` poll between jobs everywhere). A worker that
+dies (killed, out of memory) is replaced and its job is given to another worker; a job that kills
+two workers stops the run (:class:`~shield.errors.WorkerError` naming the pair). Offsets are dual
 bounds whichever process solved them; only timings and node counts differ between runs.
 """
 
@@ -33,11 +34,13 @@ import os
 import pickle
 import queue
 import signal
+import sys
 import traceback
 from collections.abc import Callable, Generator, Hashable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from shield.errors import WorkerError
 from shield.verify.cache import verifier_source_hash
 from shield.verify.search import StepSearch
 
@@ -125,6 +128,22 @@ def drive_here(job: PairJob) -> Any:
 # -- the worker -----------------------------------------------------------------------------------
 
 
+def _die_with_parent() -> None:
+    """On Linux, ask the kernel to SIGKILL this process when its parent dies
+    (``prctl(PR_SET_PDEATHSIG)``): a worker in the middle of a long MILP would otherwise run it to
+    the end. Elsewhere (and as a second line) the worker polls ``getppid`` between jobs. The
+    workers are started from the parent's main thread, whose end is the process's."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # no libc prctl: the getppid poll remains
+        pass
+
+
 def _worker_main(inbox: Any, results: Any, source_hash: str) -> None:
     """A worker: jobs from ``inbox`` until ``None``; messages to ``results``.
 
@@ -135,8 +154,11 @@ def _worker_main(inbox: Any, results: Any, source_hash: str) -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     pid, parent = os.getpid(), os.getppid()
+    _die_with_parent()
+    if os.getppid() != parent:  # the parent died before the line above
+        return
     if source_hash and source_hash != verifier_source_hash():
-        err = RuntimeError(
+        err = WorkerError(
             f"this worker (pid {pid}) imported another version of the verifier than the "
             "process that started the run (were shield/ or rebar_env/ sources edited during the "
             "run?); restart the run (resuming it keeps the finished pairs)"
@@ -372,7 +394,7 @@ class _Scheduler:
                 job = self.jobs[w.job]
                 if job.tries >= _MAX_TRIES:
                     what = "its bounds" if job.k is None else f"direction {job.k}"
-                    raise RuntimeError(
+                    raise WorkerError(
                         f"pair {job.pair.key}, step {job.step}: {what} killed {job.tries} worker "
                         f"processes (last exit code {w.proc.exitcode}); the finished pairs are "
                         "kept (resume the run to compute the rest)"
@@ -436,7 +458,7 @@ def run_pair_jobs(
     :param start_here: while no worker has started up (about a second of imports), run calls
         (a step's bounds) in this process; ``False``: every job runs on a worker.
     :return: the :class:`ScheduleStats`.
-    :raises RuntimeError: a job killed two workers, or a worker refused its sources; an exception
+    :raises WorkerError: a job killed two workers, or a worker refused its sources; an exception
         raised by a job is re-raised here with a note naming the pair, step and direction.
     """
     stats = ScheduleStats() if stats is None else stats

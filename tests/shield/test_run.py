@@ -243,7 +243,7 @@ def test_interrupted_pool_keeps_finished_pairs(setup, tmp_path, monkeypatch):
                          backend="process", workers=2)  # fmt: skip
     monkeypatch.undo()
     cert = load_certificate(out)
-    assert len(cert.pairs) == 1 and writes == [0, 1]
+    assert len(cert.pairs) == 1 and writes == [1]  # nothing is written before a pair is done
     assert not [p for p in __import__("multiprocessing").active_children()
                 if p.name.startswith("rebar-verify-worker")]  # fmt: skip
 

@@ -10,6 +10,7 @@ import pytest
 
 from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
+from shield.errors import WorkerError
 from shield.verify.backends import verify_pairs
 from shield.verify.rebar import verify_pair
 from shield.verify.scheduler import Call, ScheduleStats, drive_here, run_pair_jobs
@@ -90,7 +91,7 @@ def test_dead_worker_is_replaced_and_its_job_retried(tmp_path):
 
 
 def test_job_that_kills_two_workers_stops_the_run():
-    with pytest.raises(RuntimeError, match=r"pair b, step 0: its bounds killed 2 worker"):
+    with pytest.raises(WorkerError, match=r"pair b, step 0: its bounds killed 2 worker"):
         run_pair_jobs([("b", lambda: _calls(Call(_always_die, ())))], 2, lambda k, v: None,
                       source_hash="", start_here=False)  # fmt: skip
 
@@ -105,6 +106,6 @@ def test_job_error_names_pair_and_step():
 
 def test_worker_refuses_another_verifier_version():
     """A worker that imported other verifier sources than its parent does no job."""
-    with pytest.raises(RuntimeError, match="another version of the verifier"):
+    with pytest.raises(WorkerError, match="another version of the verifier"):
         run_pair_jobs([("d", lambda: _calls(Call(int, ("1",))))], 1, lambda k, v: None,
                       source_hash="0" * 64, start_here=False)  # fmt: skip

@@ -28,7 +28,7 @@ import sys
 
 NAME = "verify"
 HELP = "verify a policy set with ReBAR-MA (every agent pair, in parallel); write a certificate"
-FLAGS = {"networks": "--policies", "policies": "--policies", "steps": "--steps"}
+FLAGS = {"networks": "--policies", "policies": "--policies", "steps": "--steps", "out": "--out"}
 """Library fields -> this command's flags (error messages)."""
 
 
@@ -102,6 +102,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "and verify only the others",
     )
     parser.add_argument(
+        "--force",
+        action="store_true",
+        help="start even when --out holds a certificate of another run (other policies, "
+        "options...); it is replaced once the new certificate holds its pairs",
+    )
+    parser.add_argument(
         "--backend",
         choices=("process", "serial", "ray"),
         default="process",
@@ -154,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
     from shield.errors import ResumeError
     from shield.network import load_network
     from shield.verify import PairCache, VerifyOptions, parse_pairs, run_verification
+    from shield.verify.run import partial_path
 
     # the limits first, before any work (a scenario of 10^6 agents or 10^7 directions)
     if not 3 <= args.directions <= MAX_DIRECTIONS:
@@ -182,12 +189,14 @@ def run(args: argparse.Namespace) -> int:
         report = run_verification(
             system, nets, args.policies, D, args.out, pairs=pairs, options=options,
             resume=args.resume, backend=args.backend, workers=args.workers,
-            address=args.address, cache=cache, progress=not args.no_progress,
+            address=args.address, cache=cache, progress=not args.no_progress, force=args.force,
         )  # fmt: skip
     except ResumeError as err:
         raise ValueError(f"--resume: {err.message}; use another --out or drop --resume") from None
     except KeyboardInterrupt:
-        print(f"interrupted: the finished pairs are in {args.out}; run again with --resume "
+        partial = partial_path(args.out)
+        where = partial if partial.exists() else args.out
+        print(f"interrupted: the finished pairs are in {where}; run again with --resume "
               "to verify the rest", file=sys.stderr)  # fmt: skip
         return 130
     for note in report.notes:
@@ -237,5 +246,5 @@ def run(args: argparse.Namespace) -> int:
     if not cert.complete:
         print("certificate incomplete: verify the other pairs (e.g. with --resume) for a "
               "system verdict")  # fmt: skip
-    print(f"system verified safe: {cert.verified_safe}  ->  {args.out}")
+    print(f"system verified safe: {cert.verified_safe}  ->  {report.path or args.out}")
     return 0
