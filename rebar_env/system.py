@@ -326,22 +326,31 @@ class MultiAgentSystem:
     def from_dict(cls, data: dict) -> MultiAgentSystem:
         """Inverse of :meth:`to_dict`; raises ``ValueError`` naming a missing or bad field."""
         required = ("A", "B", "c", "u_low", "u_high", "x_low", "x_high", "eps", "collision")
+        if not isinstance(data, dict):
+            raise ValueError("system: should be an object")
         for key in required:
             if key not in data:
                 raise ValueError(f"system: missing field {key!r}")
-        return cls(
-            A=np.asarray(data["A"], dtype=float),
-            B=np.asarray(data["B"], dtype=float),
-            c=np.asarray(data["c"], dtype=float),
-            u_low=np.asarray(data["u_low"], dtype=float),
-            u_high=np.asarray(data["u_high"], dtype=float),
-            x_low=np.asarray(data["x_low"], dtype=float),
-            x_high=np.asarray(data["x_high"], dtype=float),
-            eps=np.asarray(data["eps"], dtype=float),
-            collision=Polygon.from_dict(data["collision"]),
-            measurement=data.get("measurement", "shared"),
-            dynamics_names=tuple(data.get("dynamics", ())),
-        )
+        arrays = {}
+        for key in required[:-1]:
+            try:
+                arrays[key] = np.asarray(data[key], dtype=float)
+            except (TypeError, ValueError, OverflowError):
+                raise ValueError(f"system: field {key!r} is not a numeric array") from None
+        collision = data["collision"]
+        if not isinstance(collision, dict):
+            raise ValueError("system: field 'collision' should be an object")
+        try:
+            polygon = Polygon.from_dict(collision)
+        except (TypeError, OverflowError):
+            raise ValueError("system: field 'collision' is not a numeric polygon") from None
+        measurement, names = data.get("measurement", "shared"), data.get("dynamics", ())
+        if not isinstance(measurement, str):
+            raise ValueError("system: field 'measurement' should be a string")
+        if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names):
+            raise ValueError("system: field 'dynamics' should be a list of names")
+        return cls(**arrays, collision=polygon, measurement=measurement,
+                   dynamics_names=tuple(names))  # fmt: skip
 
     def content_hash(self) -> str:
         """sha256 of the canonical JSON description: equal systems hash equal."""
