@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rebar_env.actions import real_controls
 from rebar_env.scenarios import Scenario
 from rebar_env.system import MEASUREMENT_MODELS, MultiAgentSystem
 
@@ -373,7 +374,7 @@ class BatchedCore:
         """
         if not self._ready:
             raise RuntimeError("step: call reset() before step()")
-        u = np.asarray(actions, dtype=np.float64)
+        u = real_controls(actions, "actions")
         want = (self.batch_size, self.n_agents, 2)
         if u.shape != want:
             if self.batch_size == 1 and u.shape == want[1:]:

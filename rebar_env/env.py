@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
+from rebar_env.actions import as_controls, nonfinite_error
 from rebar_env.core import BatchedCore, RewardConfig
 from rebar_env.rendering import Renderer
 from rebar_env.scenarios import SCENARIOS, Scenario, make_scenario
@@ -283,7 +284,8 @@ class RebarParallelEnv(ParallelEnv):
         """Apply every agent's control and advance one step.
 
         :param actions: one control ``(2,)`` per agent in :attr:`agents`.
-        :raises ValueError: a missing or unknown agent, a wrong shape, NaN or inf (naming it).
+        :raises ValueError: a missing or unknown agent, a wrong shape, complex, string or
+            other non-real values, NaN or inf (naming it; :func:`rebar_env.actions.as_controls`).
         :raises RuntimeError: the episode has ended (call ``reset``).
         """
         if not self.agents:
@@ -299,34 +301,13 @@ class RebarParallelEnv(ParallelEnv):
         next call overwrites: copy it to keep it.
 
         :param actions: one control ``(2,)`` per agent.
-        :raises ValueError: a missing or unknown agent, a wrong shape, NaN or inf (naming it).
+        :raises ValueError: a missing or unknown agent, a wrong shape, complex, string or
+            other non-real values, NaN or inf (naming it; :func:`rebar_env.actions.as_controls`).
         """
         buf = self._action_buf
-        for i, agent in enumerate(self.possible_agents):
-            try:
-                a = actions[agent]
-            except KeyError:
-                raise ValueError(f"actions: no action for {agent}") from None
-            except TypeError:
-                raise ValueError(
-                    f"actions: expected a dict agent -> control, got {type(actions).__name__}"
-                ) from None
-            try:
-                a = np.asarray(a, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"actions[{agent!r}]: not a numeric array: {a!r}") from None
-            if a.shape != (2,):
-                raise ValueError(f"actions[{agent!r}]: expected shape (2,), got {a.shape}")
-            buf[0, i] = a
-        if len(actions) != len(self.possible_agents):
-            extra = sorted(set(actions) - set(self.possible_agents), key=str)
-            raise ValueError(f"actions: unknown agent(s) {extra}")
-        if not self._all_finite(buf):
-            bad = int(np.argwhere(~np.isfinite(buf[0]).all(axis=1))[0, 0])
-            raise ValueError(
-                f"actions[{self.possible_agents[bad]!r}]: NaN or infinite control "
-                f"{buf[0, bad].tolist()}"
-            )
+        as_controls(actions, self.possible_agents, out=buf[0], finite=False)
+        if not self._all_finite(buf):  # compiled
+            raise nonfinite_error(buf[0], self.possible_agents)
         return buf
 
     def step_array(self, controls: NDArray[np.float64]) -> StepReturn:

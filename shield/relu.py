@@ -42,8 +42,8 @@ class ReLUNetwork:
             )
         ws, bs = [], []
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            w = np.asarray(w, dtype=np.float64)
-            b = np.asarray(b, dtype=np.float64).reshape(-1)
+            w = _real_array(w, f"{self.source}: W{k}")
+            b = _real_array(b, f"{self.source}: b{k}").reshape(-1)
             if w.ndim != 2 or w.shape[0] != b.shape[0]:
                 raise ValueError(
                     f"{self.source}: layer {k}: W{k} has shape {w.shape}, b{k} has {b.shape}"
@@ -135,3 +135,15 @@ class ReLUNetwork:
             tuple(layers[k]["b"] for k in range(n)),
             source=source,
         )
+
+
+def _real_array(value: ArrayLike, where: str) -> NDArray[np.float64]:
+    """``value`` as float64, refusing what a cast would silently change: complex (the imaginary
+    part dropped), bool, strings (``"1.5"`` parsed), objects."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: not a numeric array") from None
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"{where}: weights must be real numbers, got dtype {arr.dtype}")
+    return arr.astype(np.float64)

@@ -75,7 +75,7 @@ from shield.certificate.rbpoa import (
     polygon_from_offsets,
     step_verified_safe,
 )
-from shield.certificate.witness import Witness, audit_witnesses, falsify_steps, is_member
+from shield.certificate.witness import Witness, audit_witnesses, falsify_empty, is_member
 
 __all__ = [
     "CELL_MARGIN_RULE",
@@ -92,7 +92,7 @@ __all__ = [
     "Certificate",
     "Witness",
     "audit_witnesses",
-    "falsify_steps",
+    "falsify_empty",
     "is_member",
     "PairEntry",
     "PairSets",

@@ -26,7 +26,7 @@ from shield.certificate.schema import (
     finite_matrix,
     need_field,
 )
-from shield.certificate.witness import audit_witnesses, falsify_steps
+from shield.certificate.witness import audit_witnesses, falsify_empty
 from shield.errors import InputError
 from shield.network import ReLUNetwork, load_network
 
@@ -434,13 +434,13 @@ def strip_timings(cert: Certificate | Mapping[str, Any]) -> dict[str, Any]:
 def check_policies(cert: Certificate, networks: Sequence[ReLUNetwork]) -> None:
     """Refuse policies that are not the ones the certificate was computed for, then check every
     witness of the certificate with them (:func:`shield.certificate.witness.audit_witnesses`)
-    and cross-check every step (an ``empty`` flag, offsets) by a seeded falsification sample
-    (:func:`shield.certificate.witness.falsify_steps`).
+    and cross-check every ``empty`` step by a seeded falsification sample
+    (:func:`shield.certificate.witness.falsify_empty`).
 
     :raises InputError: field ``policies``: wrong number of policies, or a hash mismatch (naming
         the agent and file).
-    :raises ValueError: a witness that is not a member of its set, or a sampled member that
-        contradicts a step (an empty step reached, an offset above a member).
+    :raises ValueError: a witness that is not a member of its set, or an empty step a sample
+        reaches.
     """
     if len(networks) != cert.system.n_agents:
         raise InputError(
@@ -456,7 +456,7 @@ def check_policies(cert: Certificate, networks: Sequence[ReLUNetwork]) -> None:
                 f"computed for {want[:12]}...; re-run `rebar verify`",
             )
     audit_witnesses(cert, networks)
-    falsify_steps(cert, networks)
+    falsify_empty(cert, networks)
 
 
 def load_policies(

@@ -64,6 +64,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from rebar_env.actions import as_controls
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import PairSets, check_policies, load_policies, open_certificate
 from shield.errors import InputError
@@ -231,18 +232,7 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         agents = self._agents
-        try:
-            proposed = np.array([actions[a] for a in agents], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
-            proposed = None
-        if (
-            proposed is None
-            or proposed.shape != (len(agents), 2)
-            or len(actions) != len(agents)
-            or not np.isfinite(proposed).all()
-        ):
-            self._base.action_array(actions)  # the env's own check raises, naming the agent
-            raise ValueError("actions: expected one finite control of shape (2,) per agent")
+        proposed = as_controls(actions, agents)  # the env's one check, naming the agent
         applied, switched, event = proposed, self._no_switch, None
         # Wrapping the env itself, with the episode running, the applied array goes to the env
         # without a dict round trip (the proposals are checked above); else the env's ``step``.

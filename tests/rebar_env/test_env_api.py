@@ -204,3 +204,24 @@ def test_registries_and_factories():
     env = rebar_env.ENVIRONMENTS["rebar/VectorField10-v0"]()
     assert env.scenario.name == "vector-field-10"
     assert rebar_env.env_fn is rebar_env.parallel_env and rebar_env.raw_env is RebarParallelEnv
+
+
+@pytest.mark.parametrize(
+    "control",
+    [1 + 2j, np.array([1 + 1j, 0.0]), ["1.5", "2"], "12", [10**400, 0], None, {"a": 1},
+     [object(), 1.0], [[1.0, 2.0]], [np.nan, 0.0]],
+)  # fmt: skip
+def test_non_real_actions_are_refused_naming_the_agent(control):
+    """Complex (the imaginary part would be dropped), strings (parsed), huge ints (an
+    OverflowError in the step), objects, wrong shapes, NaN: one ValueError naming the agent."""
+    env = parallel_env("rvo-pair-si")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions\['agent_0'\]"):
+        env.step({"agent_0": control, "agent_1": np.zeros(2)})
+    from rebar_env import BatchedCore
+
+    core = BatchedCore(make_scenario("rvo-pair-si"), batch_size=1)
+    core.reset(0)
+    if isinstance(control, complex | str):
+        with pytest.raises(ValueError, match="actions: controls must be real numbers"):
+            core.step(np.full((1, 2, 2), control))

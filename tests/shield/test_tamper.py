@@ -358,3 +358,44 @@ def _alive(pid: int) -> bool:
     except FileNotFoundError:
         return False
 
+
+
+# -- bad policy files: one line, exit code 2 -----------------------------------------------------
+
+
+def _bad_npz(kind: str, good: Path, path: Path) -> None:
+    import zipfile
+
+    blob = good.read_bytes()
+    if kind == "truncated":
+        path.write_bytes(blob[: len(blob) // 2])
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "bad-crc":
+        data = bytearray(blob)
+        data[blob.index(b"NUMPY") + 150] ^= 0xFF
+        path.write_bytes(bytes(data))
+    elif kind == "npy-renamed":
+        np.save(path.with_suffix(".npy"), np.zeros(3))
+        path.with_suffix(".npy").rename(path)
+    elif kind == "huge-header":
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr("W0.npy", b"\x93NUMPY\x01\x00" + (60000).to_bytes(2, "little")
+                        + b" " * 60000)  # fmt: skip
+    else:  # a dtype: complex, string, bool weights
+        w = {"complex": np.ones((4, 8)) + 1j, "string": np.full((4, 8), "1"),
+             "bool": np.ones((4, 8), bool)}[kind]  # fmt: skip
+        np.savez(path, W0=w, b0=np.zeros(4), W1=np.ones((2, 4)), b1=np.zeros(2))
+
+
+@pytest.mark.parametrize("kind", ["truncated", "empty", "bad-crc", "npy-renamed", "huge-header",
+                                  "complex", "string", "bool"])  # fmt: skip
+def test_bad_policy_file_is_one_line_exit_2(real, tmp_path, capsys, kind):
+    bad = tmp_path / "agent_0.npz"
+    _bad_npz(kind, Path(real["paths"][0]), bad)
+    rc = main(["verify", "--scenario", "circle-swap", "--n-agents", "2", "--policies", str(bad),
+               real["paths"][1], "--directions", str(K), "--out", str(tmp_path / "c.json"),
+               "--no-cache", "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "Traceback" not in err
+    assert err.startswith(f"rebar verify: error: {bad}: not a readable .npz policy file (")
