@@ -3,7 +3,10 @@
 Every pair ``i < j`` of the scenario is one sub-problem (the paper's Algorithm 2); the pairs run
 on a local ``spawn`` process pool (default: all cores, ``--workers N``) or on a Ray cluster
 (``--backend ray [--address ADDR]``). The certificate is rewritten atomically as each pair
-finishes, so an interrupted run keeps every finished pair and ``--resume`` computes only the rest.
+finishes, so an interrupted run keeps every finished pair and ``--resume`` computes only the rest;
+``--out`` is only replaced by a certificate holding every pair it held (progress goes to
+``<stem>.partial.json`` until then), a certificate of another run there needs ``--force``, and a
+lock on ``<out>.lock`` makes a second run on the same ``--out`` fail at once.
 Finished pairs are also cached on disk (``--cache DIR``, default ``~/.cache/rebar``): re-verifying
 after retraining one agent recomputes only the pairs involving that agent.
 
