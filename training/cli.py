@@ -58,7 +58,16 @@ def flag_of(module, field: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``rebar`` console script."""
+    """Entry point of the ``rebar`` console script: a bad input or a Ctrl-C (also while the
+    commands and numpy are still being imported) is one line on stderr, no traceback."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from shield.errors import InputError, MissingExtraError, WorkerError
 
     args = build_parser().parse_args(argv)

@@ -27,6 +27,7 @@ the sha256 of its weights, the same for both formats of one network.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 NAME = "verify"
@@ -199,8 +200,12 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         partial = partial_path(args.out)
         where = partial if partial.exists() else args.out
-        print(f"interrupted: the finished pairs are in {where}; run again with --resume "
-              "to verify the rest", file=sys.stderr)  # fmt: skip
+        if os.path.exists(where):
+            print(f"interrupted: the finished pairs are in {where}; run again with --resume "
+                  "to verify the rest", file=sys.stderr)  # fmt: skip
+        else:
+            print(f"interrupted before a pair finished: nothing written to {args.out}",
+                  file=sys.stderr)  # fmt: skip
         return 130
     for note in report.notes:
         print(note, file=sys.stderr)
