@@ -256,7 +256,12 @@ def test_second_concurrent_run_fails_at_once(real, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("rebar verify: error: --out: another rebar verify is writing")
     assert "\n" not in err and not out.exists()
+    # a killed run's temporary files (atomic_write's ``.<name>.*.tmp``) go with the next run
+    stale = [tmp_path / ".c.json.k1ll3d.tmp", tmp_path / ".c.partial.json.k1ll3d.tmp"]
+    for f in stale:
+        f.write_bytes(b"x" * 1000)
     assert main(_cli(real, out)) == 0 and load_certificate(out).complete  # the lock is gone
+    assert not any(f.exists() for f in stale) and not out.with_name("c.json.lock").exists()
 
 
 def test_out_of_another_run_needs_force_and_is_replaced_by_a_superset(real, tmp_path, capsys):
