@@ -404,3 +404,17 @@ def test_bad_policy_file_is_one_line_exit_2(real, tmp_path, capsys, kind):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "\n" not in err and "Traceback" not in err
     assert err.startswith(f"rebar verify: error: {bad}: not a readable .npz policy file (")
+
+
+def test_forced_run_that_does_not_cover_the_old_pairs_writes_the_partial_file(real, tmp_path):
+    """``force`` over another run's certificate, verifying none of its pairs: ``--out`` keeps the
+    old certificate and the new one goes to ``<stem>.partial.json``."""
+    out = tmp_path / "c.json"
+    out.write_text(real["out"].read_text())
+    before = out.read_bytes()
+    rep = run_verification(real["system"], real["nets"], real["paths"], unit_directions(K), out,
+                           pairs=[], options=VerifyOptions(steps=1), force=True,
+                           backend="serial")  # fmt: skip
+    assert rep.path == partial_path(out) == tmp_path / "c.partial.json"
+    assert out.read_bytes() == before and load_certificate(rep.path).pairs == []
+    assert any("unchanged" in n for n in rep.notes)
