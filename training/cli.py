@@ -58,8 +58,17 @@ def flag_of(module, field: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``rebar`` console script."""
-    from shield.errors import InputError, MissingExtraError
+    """Entry point of the ``rebar`` console script: a bad input or a Ctrl-C (also while the
+    commands and numpy are still being imported) is one line on stderr, no traceback."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    from shield.errors import InputError, MissingExtraError, WorkerError
 
     args = build_parser().parse_args(argv)
     try:
@@ -72,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rebar {args.command}: error: {flag_of(module, err.field)}: {err.message}",
               file=sys.stderr)  # fmt: skip
         return 2
-    except (ValueError, FileNotFoundError, MissingExtraError) as err:
+    except (ValueError, FileNotFoundError, MissingExtraError, WorkerError) as err:
         print(f"rebar {args.command}: error: {err}", file=sys.stderr)
         return 2
 

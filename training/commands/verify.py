@@ -3,7 +3,10 @@
 Every pair ``i < j`` of the scenario is one sub-problem (the paper's Algorithm 2); the pairs run
 on a local ``spawn`` process pool (default: all cores, ``--workers N``) or on a Ray cluster
 (``--backend ray [--address ADDR]``). The certificate is rewritten atomically as each pair
-finishes, so an interrupted run keeps every finished pair and ``--resume`` computes only the rest.
+finishes, so an interrupted run keeps every finished pair and ``--resume`` computes only the rest;
+``--out`` is only replaced by a certificate holding every pair it held (progress goes to
+``<stem>.partial.json`` until then), a certificate of another run there needs ``--force``, and a
+lock on ``<out>.lock`` makes a second run on the same ``--out`` fail at once.
 Finished pairs are also cached on disk (``--cache DIR``, default ``~/.cache/rebar``): re-verifying
 after retraining one agent recomputes only the pairs involving that agent.
 
@@ -24,11 +27,12 @@ the sha256 of its weights, the same for both formats of one network.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 NAME = "verify"
 HELP = "verify a policy set with ReBAR-MA (every agent pair, in parallel); write a certificate"
-FLAGS = {"networks": "--policies", "policies": "--policies", "steps": "--steps"}
+FLAGS = {"networks": "--policies", "policies": "--policies", "steps": "--steps", "out": "--out"}
 """Library fields -> this command's flags (error messages)."""
 
 
@@ -61,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--directions",
         type=int,
         default=40,
-        help="number of facet directions, evenly spaced from (1, 0) (default 40)",
+        help="number of facet directions, evenly spaced from (1, 0) (default 40, at most 10000)",
     )
     parser.add_argument("--steps", type=int, default=1, help="backward steps tau (default 1)")
     parser.add_argument(
@@ -100,6 +104,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep the pairs already in --out (same system, policies, options) "
         "and verify only the others",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="start even when --out holds a certificate of another run (other policies, "
+        "options...); it is replaced once the new certificate holds its pairs",
     )
     parser.add_argument(
         "--backend",
@@ -150,10 +160,18 @@ def run(args: argparse.Namespace) -> int:
     """Verify, print a per-pair table, write the certificate (rewritten after every pair)."""
     from rebar_env.geometry import unit_directions
     from rebar_env.scenarios import make_scenario
+    from shield.certificate.schema import MAX_AGENTS, MAX_DIRECTIONS
     from shield.errors import ResumeError
     from shield.network import load_network
     from shield.verify import PairCache, VerifyOptions, parse_pairs, run_verification
+    from shield.verify.run import partial_path
 
+    # the limits first, before any work (a scenario of 10^6 agents or 10^7 directions)
+    if not 3 <= args.directions <= MAX_DIRECTIONS:
+        raise ValueError(f"--directions: need 3 to {MAX_DIRECTIONS}, got {args.directions}")
+    for what, n in (("--n-agents", args.n_agents), ("--policies", len(args.policies))):
+        if n is not None and n > MAX_AGENTS:
+            raise ValueError(f"{what}: at most {MAX_AGENTS} agents, got {n}")
     if args.backend != "ray" and args.address is not None:
         raise ValueError("--address: only with --backend ray")
     if args.no_cache and args.cache is not None:
@@ -175,13 +193,19 @@ def run(args: argparse.Namespace) -> int:
         report = run_verification(
             system, nets, args.policies, D, args.out, pairs=pairs, options=options,
             resume=args.resume, backend=args.backend, workers=args.workers,
-            address=args.address, cache=cache, progress=not args.no_progress,
+            address=args.address, cache=cache, progress=not args.no_progress, force=args.force,
         )  # fmt: skip
     except ResumeError as err:
         raise ValueError(f"--resume: {err.message}; use another --out or drop --resume") from None
     except KeyboardInterrupt:
-        print(f"interrupted: the finished pairs are in {args.out}; run again with --resume "
-              "to verify the rest", file=sys.stderr)  # fmt: skip
+        partial = partial_path(args.out)
+        where = partial if partial.exists() else args.out
+        if os.path.exists(where):
+            print(f"interrupted: the finished pairs are in {where}; run again with --resume "
+                  "to verify the rest", file=sys.stderr)  # fmt: skip
+        else:
+            print(f"interrupted before a pair finished: nothing written to {args.out}",
+                  file=sys.stderr)  # fmt: skip
         return 130
     for note in report.notes:
         print(note, file=sys.stderr)
@@ -230,5 +254,5 @@ def run(args: argparse.Namespace) -> int:
     if not cert.complete:
         print("certificate incomplete: verify the other pairs (e.g. with --resume) for a "
               "system verdict")  # fmt: skip
-    print(f"system verified safe: {cert.verified_safe}  ->  {args.out}")
+    print(f"system verified safe: {cert.verified_safe}  ->  {report.path or args.out}")
     return 0
