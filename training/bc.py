@@ -8,6 +8,13 @@
    so an interrupted run leaves the last complete checkpoint readable.
 4. Save ``agent_<i>.npz`` (the verifier's format) + ``agent_<i>.json`` and ``summary.json``.
 
+With ``verifiable=True`` (:class:`BCConfig`) the fit is trained for verification (Xiao, Tjeng,
+Shafiullah and Madry, ICLR 2019): the loss adds a ReLU-stability term on the interval bounds of
+every hidden neuron over boxes of measured states (:func:`stability_loss`) and an L1 term; after
+the fit the smallest weights are set to exactly zero and a short fine-tune keeps them there. The
+verifier then needs fewer binaries (:func:`training.stability.verifier_binaries`, recorded in the
+sidecars and ``summary.json`` for every run).
+
 With ``shared=True`` one network is trained on every agent's data seen through its ego-centric
 view (:func:`training.policies.ego_transform`); each agent's exported file is that network with
 the agent's view folded into the first layer.
@@ -33,6 +40,13 @@ from tqdm.auto import tqdm
 
 from rebar_env.scenarios import Scenario
 from shield.network import ReLUNetwork
+from shield.verify.bounds import affine_bounds
+from shield.verify.uncertainty import (
+    full_region,
+    measurement_box,
+    measurement_domain,
+    noise_radius,
+)
 from training.configs import BCConfig
 from training.datasets import Dataset, Policy, collect_rollouts
 from training.io import write_json
@@ -45,8 +59,31 @@ from training.policies import (
     save_policy,
 )
 from training.seeding import seed_everything
+from training.stability import verifier_binaries
 
-__all__ = ["AgentFit", "BCConfig", "BCResult", "dagger", "default_hidden_sizes", "train_bc"]
+__all__ = [
+    "AgentFit",
+    "BCConfig",
+    "BCResult",
+    "StabilityBoxes",
+    "VERIFIABLE_FIELDS",
+    "dagger",
+    "default_hidden_sizes",
+    "prune_masks",
+    "stability_loss",
+    "train_bc",
+]
+
+VERIFIABLE_FIELDS = (
+    "verifiable",
+    "stability_weight",
+    "stability_boxes",
+    "stability_box_fraction",
+    "l1_weight",
+    "prune_fraction",
+    "finetune_epochs",
+)
+"""The :class:`BCConfig` fields of training for verification (recorded in every sidecar)."""
 
 
 def default_hidden_sizes(scenario: Scenario) -> list[int]:
@@ -77,6 +114,80 @@ class AgentFit:
     n_train: int
     n_val: int
     history: list[dict[str, float]] = field(default_factory=list)
+    module: nn.Module | None = None
+    """The trained torch module, on standardised inputs ``(x - input_mean) / input_std``."""
+    input_mean: NDArray[np.float64] | None = None
+    input_std: NDArray[np.float64] | None = None
+    pruned: int = 0
+    """Weights held at exactly zero (``verifiable`` with pruning), of ``n_weights``."""
+    n_weights: int = 0
+
+
+@dataclass(frozen=True)
+class StabilityBoxes:
+    """Where the ReLU-stability term looks, in the coordinates of a fit's raw inputs ``x``.
+
+    :param fixed_low: ``(K, D)`` lower corners of boxes used at every step (the verifier's own
+        box of each pair: measured states that can reach the collision set in one step).
+    :param fixed_high: ``(K, D)`` upper corners.
+    :param half_width: ``(D,)`` half-width of the boxes around training states.
+    :param domain_low: ``(D,)`` the measured-state domain the boxes are clipped to.
+    :param domain_high: ``(D,)``.
+    """
+
+    fixed_low: NDArray[np.float64]
+    fixed_high: NDArray[np.float64]
+    half_width: NDArray[np.float64]
+    domain_low: NDArray[np.float64]
+    domain_high: NDArray[np.float64]
+
+
+def stability_loss(module: nn.Module, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """Xiao et al.'s ReLU-stability loss: ``mean(-tanh(1 + l * u))`` over every hidden neuron and
+    box, ``[l, u]`` its interval (IBP) pre-activation bounds for inputs in the box (differentiable).
+
+    It is near ``-1`` for a neuron whose bounds have one sign (stable: no binary) and near ``+1``
+    for one that straddles zero widely.
+
+    :param module: a ``Linear``/``ReLU`` MLP.
+    :param low: ``(K, D)`` lower corners of the input boxes.
+    :param high: ``(K, D)`` upper corners.
+    """
+    linears = [m for m in module if isinstance(m, nn.Linear)]
+    mid, rad = (low + high) / 2, (high - low) / 2
+    terms = []
+    for lin in linears[:-1]:
+        zm = mid @ lin.weight.T + lin.bias
+        zr = rad @ lin.weight.abs().T
+        lo, hi = zm - zr, zm + zr
+        terms.append(-torch.tanh(1.0 + lo * hi))
+        lo, hi = torch.relu(lo), torch.relu(hi)
+        mid, rad = (lo + hi) / 2, (hi - lo) / 2
+    return torch.cat(terms, dim=1).mean()
+
+
+def _l1(module: nn.Module) -> torch.Tensor:
+    return sum(m.weight.abs().sum() for m in module if isinstance(m, nn.Linear))
+
+
+def prune_masks(module: nn.Module, fraction: float) -> list[torch.Tensor]:
+    """Masks of the ``Linear`` weights keeping all but the ``fraction`` of smallest magnitude
+    (all layers ranked together; ``1.0`` keeps, ``0.0`` prunes).
+
+    :param module: a ``Linear``/``ReLU`` MLP.
+    :param fraction: share of the weights to prune, in ``[0, 1)``.
+    """
+    weights = [m.weight.detach() for m in module if isinstance(m, nn.Linear)]
+    flat = torch.cat([w.abs().reshape(-1) for w in weights])
+    k = int(fraction * flat.numel())
+    keep = torch.ones_like(flat)
+    if k > 0:
+        keep[torch.argsort(flat, stable=True)[:k]] = 0.0
+    masks, start = [], 0
+    for w in weights:
+        masks.append(keep[start : start + w.numel()].reshape(w.shape))
+        start += w.numel()
+    return masks
 
 
 @dataclass
@@ -107,8 +218,14 @@ def _fit(
     desc: str,
     on_improve: Callable[[ReLUNetwork], None] | None = None,
     init: ReLUNetwork | None = None,
+    boxes: StabilityBoxes | None = None,
 ) -> AgentFit:
-    """Fit one MLP on inputs ``x`` (M, D), targets ``y`` (M, 2); export in ``x`` coordinates."""
+    """Fit one MLP on inputs ``x`` (M, D), targets ``y`` (M, 2); export in ``x`` coordinates.
+
+    With ``config.verifiable`` the loss adds the stability term on ``boxes`` and the L1 term,
+    and the fit ends with pruning and a masked fine-tune (the model kept is the best on the
+    validation objective: MSE plus the weighted stability term on fixed validation boxes).
+    """
     xt = torch.as_tensor(np.asarray(x), dtype=torch.float64)
     yt = torch.as_tensor(np.asarray(y), dtype=torch.float64)
     vm = torch.as_tensor(val_mask)
@@ -131,10 +248,46 @@ def _fit(
                 for lin, w, b in zip(linears, inv.weights, inv.biases, strict=True):
                     lin.weight.copy_(torch.as_tensor(w))
                     lin.bias.copy_(torch.as_tensor(b))
-    opt = torch.optim.Adam(module.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=config.lr_patience)
-    baseline = float(((y_va - y_tr.mean(0)) ** 2).mean())
+    verifiable = config.verifiable and boxes is not None
     gen = torch.Generator().manual_seed(config.seed)
+    if verifiable:
+
+        def std_of(v: NDArray) -> torch.Tensor:
+            return (torch.as_tensor(np.asarray(v, np.float64)) - mean) / std
+
+        fixed_lo, fixed_hi = std_of(boxes.fixed_low), std_of(boxes.fixed_high)
+        half = torch.as_tensor(np.asarray(boxes.half_width, np.float64)) / std
+        dom_lo, dom_hi = std_of(boxes.domain_low), std_of(boxes.domain_high)
+        n_box = max(0, int(config.stability_boxes))
+
+        def around(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            lo = torch.maximum(torch.minimum(c - half, dom_hi), dom_lo)
+            hi = torch.minimum(torch.maximum(c + half, dom_lo), dom_hi)
+            return torch.cat([fixed_lo, lo]), torch.cat([fixed_hi, hi])
+
+        val_centres = x_va[torch.randperm(x_va.shape[0], generator=gen)[: max(1, n_box)]]
+        val_boxes = around(val_centres)
+
+    def objective(xb: torch.Tensor, yb: torch.Tensor) -> torch.Tensor:
+        """The training loss on a minibatch (its first states centre the stability boxes)."""
+        loss = ((module(xb) - yb) ** 2).mean()
+        if verifiable:
+            centres = xb[: max(0, int(config.stability_boxes))]
+            lo, hi = around(centres)
+            loss = loss + config.stability_weight * stability_loss(module, lo, hi)
+            loss = loss + config.l1_weight * _l1(module)
+        return loss
+
+    def val_objective() -> tuple[float, float]:
+        """(validation MSE, the objective the best model is chosen by)."""
+        mse = _mse(module, x_va, y_va)
+        if not verifiable:
+            return mse, mse
+        with torch.no_grad():
+            rs = float(stability_loss(module, *val_boxes))
+        return mse, mse + config.stability_weight * rs
+
+    baseline = float(((y_va - y_tr.mean(0)) ** 2).mean())
     n_tr = x_tr.shape[0]
     steps = math.ceil(n_tr / config.batch_size)
     if config.steps_per_epoch is not None:
@@ -143,39 +296,71 @@ def _fit(
     def export() -> ReLUNetwork:
         return fold_input_affine(module_to_network(module), scale, offset)
 
-    best_val, best_state, best_epoch, stale = _mse(module, x_va, y_va), None, 0, 0
-    best_state = {k: v.clone() for k, v in module.state_dict().items()}
-    if on_improve is not None:
-        on_improve(export())
+    linears = [m for m in module if isinstance(m, nn.Linear)]
+    masks: list[torch.Tensor] | None = None
     history: list[dict[str, float]] = []
-    bar = tqdm(range(1, config.epochs + 1), desc=desc, disable=not config.progress, leave=True)
-    epoch = 0
-    for epoch in bar:
-        perm = torch.randperm(n_tr, generator=gen)
-        run = 0.0
-        module.train()
-        for s in range(steps):
-            idx = perm[s * config.batch_size : (s + 1) * config.batch_size]
-            loss = ((module(x_tr[idx]) - y_tr[idx]) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            run += loss.item()
-        val = _mse(module, x_va, y_va)
-        sched.step(val)
-        history.append({"epoch": epoch, "train_loss": run / steps, "val_loss": val})
-        if val < best_val * (1.0 - config.min_rel_improvement):
-            best_val, best_epoch, stale = val, epoch, 0
-            best_state = {k: v.clone() for k, v in module.state_dict().items()}
-            if on_improve is not None:
-                on_improve(export())
-        else:
-            stale += 1
-        bar.set_postfix(train=f"{run / steps:.3g}", val=f"{val:.3g}", best=f"{best_val:.3g}")
-        if stale >= config.patience:
-            break
-    bar.close()
-    module.load_state_dict(best_state)
+    epoch = best_epoch = 0
+
+    def train(n_epochs: int, lr: float, phase: str) -> tuple[float, float]:
+        """Run up to ``n_epochs`` (early stopping), keep the best state; its (MSE, objective)."""
+        nonlocal epoch, best_epoch
+        opt = torch.optim.Adam(module.parameters(), lr=lr, weight_decay=config.weight_decay)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, factor=0.5, patience=config.lr_patience
+        )
+        best_mse, best = val_objective()
+        best_state = {k: v.clone() for k, v in module.state_dict().items()}
+        if on_improve is not None:
+            on_improve(export())
+        stale = 0
+        bar = tqdm(range(1, n_epochs + 1), desc=desc + phase, disable=not config.progress,
+                   leave=True)  # fmt: skip
+        for _ in bar:
+            epoch += 1
+            perm = torch.randperm(n_tr, generator=gen)
+            run = 0.0
+            module.train()
+            for s in range(steps):
+                idx = perm[s * config.batch_size : (s + 1) * config.batch_size]
+                loss = objective(x_tr[idx], y_tr[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if masks is not None:
+                    for lin, mask in zip(linears, masks, strict=True):
+                        lin.weight.grad.mul_(mask)
+                opt.step()
+                if masks is not None:
+                    with torch.no_grad():
+                        for lin, mask in zip(linears, masks, strict=True):
+                            lin.weight.mul_(mask)
+                run += loss.item()
+            val, obj = val_objective()
+            sched.step(obj)
+            history.append({"epoch": epoch, "train_loss": run / steps, "val_loss": val,
+                            "val_objective": obj})  # fmt: skip
+            if obj < best - config.min_rel_improvement * abs(best):
+                best_mse, best, stale, best_epoch = val, obj, 0, epoch
+                best_state = {k: v.clone() for k, v in module.state_dict().items()}
+                if on_improve is not None:
+                    on_improve(export())
+            else:
+                stale += 1
+            bar.set_postfix(train=f"{run / steps:.3g}", val=f"{val:.3g}", best=f"{best:.3g}")
+            if stale >= config.patience:
+                break
+        bar.close()
+        module.load_state_dict(best_state)
+        return best_mse, best
+
+    best_val, _ = train(config.epochs, config.lr, "")
+    pruned = 0
+    if verifiable and config.prune_fraction > 0:
+        masks = prune_masks(module, config.prune_fraction)
+        with torch.no_grad():
+            for lin, mask in zip(linears, masks, strict=True):
+                lin.weight.mul_(mask)
+        pruned = int(sum(int((m == 0).sum()) for m in masks))
+        best_val, _ = train(max(0, config.finetune_epochs), config.lr * 0.3, " fine-tune")
     return AgentFit(
         network=export(),
         train_loss=_mse(module, x_tr, y_tr),
@@ -186,6 +371,46 @@ def _fit(
         n_train=int(n_tr),
         n_val=int(x_va.shape[0]),
         history=history,
+        module=module,
+        input_mean=mean.numpy().copy(),
+        input_std=std.numpy().copy(),
+        pruned=pruned,
+        n_weights=int(sum(lin.weight.numel() for lin in linears)),
+    )
+
+
+def _stability_boxes(
+    scenario: Scenario,
+    agent: int,
+    config: BCConfig,
+    view: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+) -> StabilityBoxes:
+    """The stability boxes of ``agent``'s network: the verifier's box of each of its pairs (the
+    measured states of :func:`shield.verify.uncertainty.full_region`), the half-width of the
+    boxes around training states and the measured-state domain, through ``view`` (an affine
+    input map ``z = M y + o``, e.g. the ego view; interval images) if given."""
+    sys_ = scenario.system
+    target = (sys_.collision.H, sys_.collision.d)
+    lows, highs = [], []
+    for i, j in sys_.pairs:
+        if agent not in (i, j):
+            continue
+        region = full_region(sys_, i, j, target)
+        if region is not None:
+            lo, hi = measurement_box(sys_, region)
+            lows.append(lo)
+            highs.append(hi)
+    dom_lo, dom_hi = measurement_domain(sys_)
+    half = config.stability_box_fraction * (dom_hi - dom_lo) / 2 + noise_radius(sys_)
+    if view is not None:
+        m, o = view
+        boxes = [affine_bounds(m, o, lo, hi) for lo, hi in zip(lows, highs, strict=True)]
+        lows, highs = [b[0] for b in boxes], [b[1] for b in boxes]
+        dom_lo, dom_hi = affine_bounds(m, o, dom_lo, dom_hi)
+        half = np.abs(m) @ half
+    d = len(dom_lo)
+    return StabilityBoxes(
+        np.array(lows).reshape(-1, d), np.array(highs).reshape(-1, d), half, dom_lo, dom_hi
     )
 
 
@@ -259,6 +484,7 @@ def train_bc(
                 f"bc agent_{i}",
                 on_improve=saver(i, {"status": "checkpoint"}),
                 init=None if init is None else init.networks[i],
+                boxes=_stability_boxes(scenario, i, config) if config.verifiable else None,
             )
             fits.append(fit)
             nets.append(fit.network)
@@ -289,7 +515,18 @@ def train_bc(
                     status="checkpoint",
                 )
 
-        fit = _fit(x, y, vm, hidden, config, "bc shared", on_improve=save_all, init=init_net)
+        boxes = None
+        if config.verifiable:  # every agent's boxes, seen through its own view
+            parts = [_stability_boxes(scenario, i, config, views[i]) for i in range(sys_.n_agents)]
+            boxes = StabilityBoxes(
+                np.concatenate([b.fixed_low for b in parts]),
+                np.concatenate([b.fixed_high for b in parts]),
+                np.max([b.half_width for b in parts], axis=0),
+                np.min([b.domain_low for b in parts], axis=0),
+                np.max([b.domain_high for b in parts], axis=0),
+            )
+        fit = _fit(x, y, vm, hidden, config, "bc shared", on_improve=save_all, init=init_net,
+                   boxes=boxes)  # fmt: skip
         for i, (mv, ov) in enumerate(views):
             fits.append(fit)
             nets.append(fold_input_affine(fit.network, mv, ov, source=f"shared->agent_{i}"))
@@ -305,6 +542,8 @@ def train_bc(
         )
     wall = time.perf_counter() - start
     policies = PolicySet.for_system(nets, sys_)
+    binaries = verifier_binaries(sys_, nets) if config.count_binaries else []
+    settings = {k: getattr(config, k) for k in VERIFIABLE_FIELDS}
     agents = []
     for i, (fit, net) in enumerate(zip(fits, nets, strict=True)):
         info = {
@@ -316,6 +555,8 @@ def train_bc(
             "best_epoch": fit.best_epoch,
             "n_train": fit.n_train,
             "n_val": fit.n_val,
+            "pruned_weights": fit.pruned,
+            "weights": fit.n_weights,
             "sha256": net.sha256(),
         }
         agents.append(info)
@@ -327,6 +568,8 @@ def train_bc(
                 **info,
                 status="final",
                 hidden_sizes=hidden,
+                training_for_verification=settings,
+                verifier_binaries=[b.to_dict() for b in binaries if i in b.agents],
             )
     summary = {
         "scenario": scenario.name,
@@ -339,6 +582,7 @@ def train_bc(
         "baseline_val_loss": float(np.mean([a["baseline_val_loss"] for a in agents])),
         "agents": agents,
         "config": asdict(config),
+        "verifier_binaries": [b.to_dict() for b in binaries],
         "wall_time_s": wall,
         **(extra_summary or {}),
     }

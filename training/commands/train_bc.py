@@ -46,6 +46,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=d.weight_decay, help="weight decay")
     parser.add_argument("--patience", type=int, default=d.patience, help="early-stop patience")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="held out")
+    v = parser.add_argument_group(
+        "training for verification",
+        "ReLU-stability and L1 terms, then pruning and a masked fine-tune (docs/train.md)",
+    )
+    v.add_argument(
+        "--verifiable",
+        action="store_true",
+        help="train for verification: fewer unstable neurons (binaries), faster rebar verify",
+    )
+    v.add_argument(
+        "--stability-weight",
+        type=float,
+        default=d.stability_weight,
+        help=f"weight of the ReLU-stability term (default {d.stability_weight})",
+    )
+    v.add_argument(
+        "--stability-boxes",
+        type=int,
+        default=d.stability_boxes,
+        help=f"boxes around training states per minibatch (default {d.stability_boxes})",
+    )
+    v.add_argument(
+        "--stability-box-fraction",
+        type=float,
+        default=d.stability_box_fraction,
+        help="half-width of those boxes, share of the domain's half-width "
+        f"(default {d.stability_box_fraction})",
+    )
+    v.add_argument(
+        "--l1-weight",
+        type=float,
+        default=d.l1_weight,
+        help=f"weight of the L1 term (default {d.l1_weight})",
+    )
+    v.add_argument(
+        "--prune-fraction",
+        type=float,
+        default=d.prune_fraction,
+        help=f"share of the weights pruned to zero (default {d.prune_fraction})",
+    )
+    v.add_argument(
+        "--finetune-epochs",
+        type=int,
+        default=d.finetune_epochs,
+        help=f"fine-tune epochs after pruning (default {d.finetune_epochs})",
+    )
     parser.add_argument(
         "--eval-episodes",
         type=int,
@@ -89,6 +135,13 @@ def run(args: argparse.Namespace) -> int:
         val_fraction=args.val_fraction,
         seed=args.seed,
         progress=args.progress,
+        verifiable=args.verifiable,
+        stability_weight=args.stability_weight,
+        stability_boxes=args.stability_boxes,
+        stability_box_fraction=args.stability_box_fraction,
+        l1_weight=args.l1_weight,
+        prune_fraction=args.prune_fraction,
+        finetune_epochs=args.finetune_epochs,
     )
     if args.dagger > 0:
         result, ds = dagger(
@@ -117,6 +170,17 @@ def run(args: argparse.Namespace) -> int:
     ]
     for a in s["agents"]:
         rows.append((f"agent_{a['agent']} val / epochs", f"{a['val_loss']:.6g} / {a['epochs']}"))
+        if args.verifiable:
+            rows.append((f"agent_{a['agent']} pruned weights",
+                         f"{a['pruned_weights']} of {a['weights']}"))  # fmt: skip
+    kind = "verifiable" if args.verifiable else "plain"
+    for b in s["verifier_binaries"]:
+        i, j = b["agents"]
+        rows.append((
+            f"verifier binaries, pair {i}-{j} ({kind})",
+            f"{b['binaries']} (unstable neurons {b['unstable'][0]} + {b['unstable'][1]} of "
+            f"{b['hidden'][0]} + {b['hidden'][1]}; interval bounds only: {b['interval']})",
+        ))  # fmt: skip
     warning = None
     if args.eval_episodes > 0:
         from training.episodes import run_episodes
