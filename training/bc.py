@@ -336,8 +336,15 @@ def _fit(
                 run += loss.item()
             val, obj = val_objective()
             sched.step(obj)
-            history.append({"epoch": epoch, "train_loss": run / steps, "val_loss": val,
-                            "val_objective": obj})  # fmt: skip
+            history.append(
+                {
+                    "epoch": epoch,
+                    "train_loss": run / steps,
+                    "val_loss": val,
+                    "val_objective": obj,
+                    "finetune": float(masks is not None),
+                }
+            )
             if obj < best - config.min_rel_improvement * abs(best):
                 best_mse, best, stale, best_epoch = val, obj, 0, epoch
                 best_state = {k: v.clone() for k, v in module.state_dict().items()}

@@ -47,7 +47,7 @@ class BCConfig:
     verifiable: bool = False
     """Train for verification (Xiao et al., ICLR 2019): add the ReLU-stability and L1 terms
     below, then prune near-zero weights and fine-tune with them held at zero. Off: plain MSE."""
-    stability_weight: float = 0.05
+    stability_weight: float = 0.1
     """Weight of the ReLU-stability term ``mean(-tanh(1 + l * u))`` over the hidden neurons'
     interval pre-activation bounds ``[l, u]`` on boxes of measured states (``verifiable``)."""
     stability_boxes: int = 64
@@ -55,11 +55,11 @@ class BCConfig:
     ``stability_box_fraction`` of the domain's half-width plus the noise radius (the inputs the
     verifier sees within the measurement noise of a state); the verifier's own box of each pair
     (the measured states that can reach the collision set in one step) is always added."""
-    stability_box_fraction: float = 0.1
+    stability_box_fraction: float = 0.02
     """Half-width of a stability box as a share of the domain's half-width, per component."""
     l1_weight: float = 1e-4
     """Weight of the L1 norm of the weights (standardised inputs), summed (``verifiable``)."""
-    prune_fraction: float = 0.5
+    prune_fraction: float = 0.3
     """Share of the weights (all layers together, smallest magnitude first) set to exactly zero
     after training (``verifiable``; 0: no pruning)."""
     finetune_epochs: int = 5
