@@ -4,6 +4,8 @@ network is the torch module, and the certificate of such a pair passes the falsi
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -112,3 +114,20 @@ def test_verifiable_pair_has_no_member_outside_its_rbpoa():
     print(f"\nverifiable rvo-pair-di: {hits} sampled states collide next step, {viol} outside")
     assert hits >= 2_500
     assert viol == 0
+
+
+def test_train_bc_verifiable_flag_records_settings_and_prints_binaries(tmp_path, capsys):
+    from training.cli import main
+
+    out = tmp_path / "bc"
+    args = ["train-bc", "--scenario", "rvo-pair-si", "--samples", "2000", "--epochs", "1",
+            "--finetune-epochs", "1", "--prune-fraction", "0.25", "--eval-episodes", "0",
+            "--out", str(out), "--no-progress", "--verifiable"]  # fmt: skip
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    meta = json.loads((out / "agent_0.json").read_text())
+    assert meta["training_for_verification"]["verifiable"] is True
+    assert meta["training_for_verification"]["prune_fraction"] == 0.25
+    assert meta["pruned_weights"] == meta["weights"] // 4
+    (pair,) = meta["verifier_binaries"]
+    assert f"verifier binaries, pair 0-1 (verifiable)  {pair['binaries']} " in text
