@@ -50,7 +50,8 @@ def verify_cli(scenario: str, policies: Path, out: Path) -> dict:
     return {
         "seconds": seconds,
         "area": None if poly is None else float(poly.area),
-        "statuses": sorted(set(step.get("status", []))),
+        "exact": sum(st in ("optimal", "implied", "infeasible") for st in step["status"]),
+        "statuses": sorted(set(step["status"])),
     }
 
 
@@ -94,6 +95,7 @@ def run_scenario(name: str, a: argparse.Namespace, root: Path) -> dict:
         runs = row[variant]["verify"]
         row[variant]["verify_seconds"] = statistics.median(v["seconds"] for v in runs)
         row[variant]["area"] = runs[-1]["area"]
+        row[variant]["exact"] = runs[-1]["exact"]
     row["time_ratio"] = row["verifiable"]["verify_seconds"] / row["plain"]["verify_seconds"]
     pa, va = row["plain"]["area"], row["verifiable"]["area"]
     row["area_ratio"] = None if not pa or va is None else va / pa
@@ -108,9 +110,9 @@ def table(rows: list[dict], a: argparse.Namespace) -> str:
         f"verify: 40 directions, one step, median of {a.repeats} alternating runs; "
         f"verifiable settings {a.verifiable_config}",
         "",
-        "| scenario | variant | binaries | verify s | ratio | RBPOA area | val MSE | goals | "
-        "collisions |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scenario | variant | binaries | verify s | ratio | exact directions | RBPOA area | "
+        "val MSE | goals | collisions |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         for variant in VARIANTS:
@@ -121,8 +123,8 @@ def table(rows: list[dict], a: argparse.Namespace) -> str:
                 area += f" ({row['area_ratio']:.2f}x)"
             lines.append(
                 f"| {row['scenario']} | {variant} | {v['binaries']} | {v['verify_seconds']:.1f} | "
-                f"{ratio} | {area} | {v['val_loss']:.4f} | {v['goal_rate']:.0%} | "
-                f"{v['collision_rate']:.0%} |"
+                f"{ratio} | {v['exact']}/40 | {area} | {v['val_loss']:.4f} | "
+                f"{v['goal_rate']:.0%} | {v['collision_rate']:.0%} |"
             )
     return "\n".join(lines)
 

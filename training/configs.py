@@ -47,7 +47,7 @@ class BCConfig:
     verifiable: bool = False
     """Train for verification (Xiao et al., ICLR 2019): add the ReLU-stability and L1 terms
     below, then prune near-zero weights and fine-tune with them held at zero. Off: plain MSE."""
-    stability_weight: float = 0.1
+    stability_weight: float = 0.03
     """Weight of the ReLU-stability term ``mean(-tanh(1 + l * u))`` over the hidden neurons'
     interval pre-activation bounds ``[l, u]`` on boxes of measured states (``verifiable``)."""
     stability_boxes: int = 64
