@@ -310,6 +310,7 @@ def _fit(
         )
         best_mse, best = val_objective()
         best_state = {k: v.clone() for k, v in module.state_dict().items()}
+        best_epoch = epoch  # the state this phase starts from
         if on_improve is not None:
             on_improve(export())
         stale = 0
