@@ -47,6 +47,7 @@ from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
 from shield.verify.cell_boxes import AgentCells, GrowingRows
+from shield.verify.cell_leaves import LeafLPs, LeafReport
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
 from shield.verify.rbpua import sample_states
 
@@ -74,6 +75,7 @@ class CellSearchResult:
         ``"min_width"`` (the deciding cells are tiny) or ``"rounds"``.
     :param members: per direction, the best member found as ``(state, error)`` (``(N, nx)``
         each; ``None``: none found).
+    :param leaves: what the LP phase on the deciding nodes did (``None``: it was off).
     """
 
     offsets: NDArray[np.float64]
@@ -85,6 +87,7 @@ class CellSearchResult:
     seconds: float
     stopped_by: str
     members: tuple[tuple[NDArray[np.float64], NDArray[np.float64]] | None, ...] = ()
+    leaves: LeafReport | None = None
 
 
 class _PairNodes:
@@ -217,6 +220,9 @@ def cell_offsets(
     attack_every: int = 5,
     gap: float = 1e-3,
     polish: bool = True,
+    lp_leaves: bool = False,
+    lp_share: float = 0.5,
+    lp_extra: int = 2,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -247,6 +253,14 @@ def cell_offsets(
         over the linear pieces of the two policies (:class:`shield.verify.pieces.PieceSearch`, LPs
         of the pair's exact model). It finds members only, so it tightens ``members_min`` (and the
         pruning against it), never the offsets' soundness.
+    :param lp_leaves: between splitting rounds, bound the deciding nodes (per direction the
+        lowest node and ``lp_extra`` next ones) by the LP relaxation of the pair model over the
+        node (:class:`shield.verify.cell_leaves.LeafLPs`: one cached HiGHS model per node shared by
+        its directions; a node whose LP is infeasible is dropped for every direction, trusting
+        HiGHS's infeasibility as the bound tightening does; otherwise the rigorous weak-duality
+        bound raises the node's bound). Runs under the same ``time_limit``.
+    :param lp_share: the LP phase runs while its seconds are below this share of the time spent.
+    :param lp_extra: see ``lp_leaves``.
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search.
@@ -276,6 +290,7 @@ def cell_offsets(
         pairs.upper = members.value.copy()
     pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
     rounds, stopped_by, reported = 0, "rounds", 0
+    leaves = LeafLPs(system, networks, i, j, (H, d)) if lp_leaves else None
 
     def report(done: int) -> None:
         nonlocal reported
@@ -314,9 +329,17 @@ def cell_offsets(
             if np.any(members.value < pairs.upper):
                 pairs.upper = np.minimum(pairs.upper, members.value)
                 pairs.prune()
-            if np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
-                stopped_by = "gap"
-                break
+        if leaves is not None and pairs.n_alive:
+            end = t0 + time_limit
+            while (pairs.n_alive and time.perf_counter() < end
+                   and leaves.report.seconds <= lp_share * (time.perf_counter() - t0)):
+                if not leaves.tighten(pairs, end, extra=lp_extra):
+                    break
+            pairs.prune()
+        if (attack and rounds % attack_every == 0 or leaves is not None) and pairs.n_alive \
+                and np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
+            stopped_by = "gap"
+            break
     report(len(D))
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
@@ -325,4 +348,5 @@ def cell_offsets(
     return CellSearchResult(
         offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
         rounds, time.perf_counter() - t0, stopped_by, best,
+        None if leaves is None else leaves.report,
     )  # fmt: skip

@@ -1,0 +1,210 @@
+"""LP bounds on the deciding nodes of the cell search (:mod:`shield.verify.cells`), shared by
+all directions.
+
+A node of the cell search is a pair of cells ``(Q_i, Q_j)`` (boxes of each agent's own true state
+and measurement error). Its cell bound treats the two displacements as independent boxes. Over
+the node, the pair model of :mod:`shield.verify.milp` is much tighter: both policies in one LP,
+each seeing the other agent's measured box, and the target on the exact next relative position.
+:class:`LeafLPs` builds, per node, the LP relaxation of :class:`~shield.verify.milp.PairModel`
+restricted to the node (true states of ``i`` and ``j`` in their cells, every other agent anywhere
+in X, ``p_j - p_i`` in the node's relative box, the measured columns of ``i`` and ``j`` boxed to
+``clip(s + e)`` over the cell, every neuron bounded by the tighter of interval arithmetic and
+linear bound propagation over those measured boxes: a superset of the node's states, so sound)
+and passes it to one HiGHS model, cached, so every direction reuses it by changing its costs only.
+
+* **Infeasible LP**: the node cannot reach the target for any direction and is closed for all of
+  them. This trusts HiGHS's infeasibility verdict, the same rule as the verifier's bound
+  tightening (:func:`shield.verify.pair_bounds.tighten_bounds`) and its empty-set step.
+* **Optimal LP**: the bound for direction ``c_k`` is the rigorous weak-duality bound
+  :meth:`~shield.verify.milp.PairModel.lp_bound` at HiGHS's row duals (never the LP objective
+  itself), widened by ``BOUND_ABS_TOL + BOUND_REL_TOL |b|``; it only ever raises the node's bound.
+* Any other status leaves the node's bound as it was.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import highspy
+import numpy as np
+from numpy.typing import NDArray
+
+from shield.highs import new_highs
+from shield.verify.bounds import BOUND_ABS_TOL, BOUND_REL_TOL, interval_bounds
+from shield.verify.crown import linear_bounds
+from shield.verify.milp import PairModel
+from shield.verify.uncertainty import Region, measurement_domain
+
+__all__ = ["LeafLPs", "LeafReport"]
+
+
+@dataclass
+class LeafReport:
+    """What the LP phase did over a search: LPs solved, node models built, nodes proved empty,
+    (node, direction) bounds raised, and raised to the best member known or above (``closed``),
+    seconds."""
+
+    lps: int = 0
+    models: int = 0
+    infeasible: int = 0
+    raised: int = 0
+    closed: int = 0
+    seconds: float = 0.0
+
+
+class LeafLPs:
+    """The node LPs of one cell search (see the module docstring), cached by cell pair.
+
+    :param system: the system.
+    :param networks: one policy per agent.
+    :param i: first agent of the pair.
+    :param j: second agent.
+    :param target: ``(H, d)`` of the target.
+    :param cache_size: node models kept (least recently used dropped first).
+    """
+
+    def __init__(self, system, networks, i: int, j: int, target, cache_size: int = 4000) -> None:
+        self.system, self.networks, self.i, self.j = system, list(networks), i, j
+        self.target = (np.asarray(target[0], float), np.asarray(target[1], float))
+        self.dlo, self.dhi = measurement_domain(system)
+        self.cache_size = int(cache_size)
+        # (cell of i, cell of j) -> (model, highs, directions done) or None: proved empty
+        self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()
+        self.report = LeafReport()
+
+    def _model(self, ci, cj, a: int, b: int) -> PairModel:
+        """The LP relaxation of the pair model over node ``(a, b)`` (a superset of its states)."""
+        system, nx = self.system, self.system.state_dim
+        s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
+        y_lo, y_hi = self.dlo.copy(), self.dhi.copy()
+        for agent, cell, idx in ((self.i, ci, a), (self.j, cj, b)):
+            own = slice(agent * nx, (agent + 1) * nx)
+            s_lo[own], s_hi[own] = cell.lo[idx, :nx], cell.hi[idx, :nx]
+            y_lo[own] = np.clip(cell.lo[idx, :nx] + cell.lo[idx, nx:], self.dlo[own], self.dhi[own])
+            y_hi[own] = np.clip(cell.hi[idx, :nx] + cell.hi[idx, nx:], self.dlo[own], self.dhi[own])
+        y_lo -= 1e-12 * (1 + np.abs(y_lo))  # the rounding of s + e
+        y_hi += 1e-12 * (1 + np.abs(y_hi))
+        region = Region(s_lo, s_hi, cj.lo[b, :2] - ci.hi[a, :2], cj.hi[b, :2] - ci.lo[a, :2])
+        bounds = {}
+        for ag in (self.i, self.j):
+            net = self.networks[ag]
+            ib = interval_bounds(net.weights, net.biases, y_lo, y_hi)
+            lb = linear_bounds(net, y_lo[None], y_hi[None])
+            bounds[ag] = [(np.maximum(lo, cl[0]), np.maximum(np.minimum(hi, ch[0]),
+                                                             np.maximum(lo, cl[0])))
+                          for (lo, hi), (cl, ch) in zip(ib, lb, strict=True)]  # fmt: skip
+        model = PairModel(system, self.networks, self.i, self.j, self.target, bounds,
+                          relax=True, region=region)  # fmt: skip
+        for y in model.y:  # the measured boxes of the node (the bounds above hold only there)
+            model.arrays["col_lo"][y] = np.maximum(model.arrays["col_lo"][y], y_lo)
+            model.arrays["col_hi"][y] = np.minimum(model.arrays["col_hi"][y], y_hi)
+        return model
+
+    def _entry(self, ci, cj, a: int, b: int, K: int):
+        key = (int(a), int(b))
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        model = self._model(ci, cj, a, b)
+        h = new_highs()
+        model.attach(h)
+        self.report.models += 1
+        entry = (model, h, np.zeros(K, dtype=bool))
+        self._cache[key] = entry
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return entry
+
+    def bound(
+        self, ci, cj, a: int, b: int, D: NDArray[np.float64], ks: NDArray[np.int64]
+    ) -> NDArray[np.float64] | None:
+        """Sound lower bounds on ``min c_k . (p_j - p_i)`` over node ``(a, b)`` for the
+        directions ``ks`` (``-inf`` where the LP gave none), or ``None``: the node's LP is
+        infeasible, so no state of the node reaches the target (in any direction)."""
+        t0 = time.perf_counter()
+        entry = self._entry(ci, cj, a, b, len(D))
+        out = np.full(len(ks), -np.inf)
+        if entry is None:
+            return None
+        model, h, done = entry
+        cols = model.objective_columns().astype(np.int32)
+        cost = np.zeros(model.n_col)
+        for n, k in enumerate(ks):
+            c = model.direction_cost(D[k])
+            h.changeColsCost(len(cols), cols, c)
+            h.run()
+            self.report.lps += 1
+            status = h.getModelStatus()
+            if status == highspy.HighsModelStatus.kInfeasible:
+                self._cache[(int(a), int(b))] = None
+                self.report.infeasible += 1
+                self.report.seconds += time.perf_counter() - t0
+                return None
+            done[k] = True
+            if status != highspy.HighsModelStatus.kOptimal:
+                continue
+            cost[cols] = c
+            bnd = model.lp_bound(cost, h.getSolution().row_dual)
+            cost[cols] = 0.0
+            if np.isfinite(bnd):
+                out[n] = bnd - (BOUND_ABS_TOL + BOUND_REL_TOL * abs(bnd))
+        self.report.seconds += time.perf_counter() - t0
+        return out
+
+    def done(self, a: int, b: int, K: int) -> NDArray[np.bool_]:
+        """Directions already bounded by the LP of node ``(a, b)`` (all: it is proved empty)."""
+        key = (int(a), int(b))
+        if key not in self._cache:
+            return np.zeros(K, dtype=bool)
+        entry = self._cache[key]
+        return np.ones(K, dtype=bool) if entry is None else entry[2]
+
+    def tighten(self, pairs, deadline: float, extra: int = 2) -> int:
+        """One pass over the deciding nodes of ``pairs`` (a :class:`shield.verify.cells.
+        _PairNodes`): per direction, its lowest node and ``extra`` next-lowest ones not yet
+        bounded by their LP in that direction; raise their bounds, close the empty ones.
+
+        :param deadline: ``time.perf_counter()`` value to stop at (the bounds stay sound).
+        :return: number of nodes whose LP was solved (0: nothing left to do).
+        """
+        lb = pairs.lb
+        K = lb.shape[1]
+        if not pairs.n_alive:
+            return 0
+        take = min(1 + int(extra), lb.shape[0])
+        if take < lb.shape[0]:
+            low = np.argpartition(lb, take - 1, axis=0)[:take]  # (take, K)
+        else:
+            low = np.broadcast_to(np.arange(lb.shape[0])[:, None], (lb.shape[0], K))
+        # deciding directions of each candidate node
+        want: dict[int, list[int]] = {}
+        for r in range(low.shape[0]):
+            for k in range(K):
+                n = int(low[r, k])
+                if np.isfinite(lb[n, k]):
+                    want.setdefault(n, []).append(k)
+        order = sorted(want, key=lambda n: float(np.min(lb[n, want[n]] - lb.min(axis=0)[want[n]])))
+        solved, empty = 0, []
+        for n in order:
+            if time.perf_counter() > deadline:
+                break
+            a, b = int(pairs.pi[n]), int(pairs.pj[n])
+            done = self.done(a, b, K)
+            ks = np.array([k for k in want[n] if not done[k]], dtype=np.int64)
+            if not len(ks):
+                continue
+            got = self.bound(pairs.ci, pairs.cj, a, b, pairs.D, ks)
+            solved += 1
+            if got is None:
+                empty.append(n)
+                continue
+            up = got > lb[n, ks]
+            if np.any(up):
+                lb[n, ks[up]] = got[up]
+                self.report.raised += int(up.sum())
+                self.report.closed += int(np.sum(got >= pairs.upper[ks]))
+        if empty:
+            pairs.close(np.array(empty, dtype=np.int64))
+        return solved
