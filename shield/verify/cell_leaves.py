@@ -161,38 +161,29 @@ class LeafLPs:
         entry = self._cache[key]
         return np.ones(K, dtype=bool) if entry is None else entry[2]
 
-    def tighten(self, pairs, deadline: float, extra: int = 2) -> int:
+    def tighten(self, pairs, deadline: float, level: NDArray[np.float64]) -> int:
         """One pass over the deciding nodes of ``pairs`` (a :class:`shield.verify.cells.
-        _PairNodes`): per direction, its lowest node and ``extra`` next-lowest ones not yet
-        bounded by their LP in that direction; raise their bounds, close the empty ones.
+        _PairNodes`): the nodes whose bound lies at or below ``level`` in some direction (the
+        ones the next round would split), most deciding first, each bounded by its LP in those
+        directions (the ones not bounded by it yet); raise their bounds, close the empty ones.
 
         :param deadline: ``time.perf_counter()`` value to stop at (the bounds stay sound).
+        :param level: ``(K,)`` per direction, the bound at or below which a node decides.
         :return: number of nodes whose LP was solved (0: nothing left to do).
         """
-        lb = pairs.lb
-        K = lb.shape[1]
         if not pairs.n_alive:
             return 0
-        take = min(1 + int(extra), lb.shape[0])
-        if take < lb.shape[0]:
-            low = np.argpartition(lb, take - 1, axis=0)[:take]  # (take, K)
-        else:
-            low = np.broadcast_to(np.arange(lb.shape[0])[:, None], (lb.shape[0], K))
-        # deciding directions of each candidate node
-        want: dict[int, list[int]] = {}
-        for r in range(low.shape[0]):
-            for k in range(K):
-                n = int(low[r, k])
-                if np.isfinite(lb[n, k]):
-                    want.setdefault(n, []).append(k)
-        order = sorted(want, key=lambda n: float(np.min(lb[n, want[n]] - lb.min(axis=0)[want[n]])))
+        lb = pairs.lb
+        K = lb.shape[1]
+        below = lb <= level
+        cand = np.nonzero(np.any(below, axis=1))[0]
+        cand = cand[np.argsort(np.min(lb[cand] - level, axis=1))]
         solved, empty = 0, []
-        for n in order:
+        for n in cand:
             if time.perf_counter() > deadline:
                 break
             a, b = int(pairs.pi[n]), int(pairs.pj[n])
-            done = self.done(a, b, K)
-            ks = np.array([k for k in want[n] if not done[k]], dtype=np.int64)
+            ks = np.nonzero(below[n] & ~self.done(a, b, K))[0]
             if not len(ks):
                 continue
             got = self.bound(pairs.ci, pairs.cj, a, b, pairs.D, ks)

@@ -222,7 +222,7 @@ def cell_offsets(
     polish: bool = True,
     lp_leaves: bool = False,
     lp_share: float = 0.5,
-    lp_extra: int = 2,
+    lp_after: int = 0,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -253,14 +253,15 @@ def cell_offsets(
         over the linear pieces of the two policies (:class:`shield.verify.pieces.PieceSearch`, LPs
         of the pair's exact model). It finds members only, so it tightens ``members_min`` (and the
         pruning against it), never the offsets' soundness.
-    :param lp_leaves: between splitting rounds, bound the deciding nodes (per direction the
-        lowest node and ``lp_extra`` next ones) by the LP relaxation of the pair model over the
-        node (:class:`shield.verify.cell_leaves.LeafLPs`: one cached HiGHS model per node shared by
-        its directions; a node whose LP is infeasible is dropped for every direction, trusting
-        HiGHS's infeasibility as the bound tightening does; otherwise the rigorous weak-duality
-        bound raises the node's bound). Runs under the same ``time_limit``.
+    :param lp_leaves: before each splitting round (from round ``lp_after`` on), bound the nodes
+        it would split (the lowest first, in the directions they decide) by the LP relaxation of
+        the pair model over the node (:class:`shield.verify.cell_leaves.LeafLPs`: one cached
+        HiGHS model per node shared by its directions). A node whose LP is infeasible is dropped
+        for every direction, trusting HiGHS's infeasibility as the bound tightening does;
+        otherwise the rigorous weak-duality bound raises the node's bound in those directions.
+        Runs under the same ``time_limit``.
     :param lp_share: the LP phase runs while its seconds are below this share of the time spent.
-    :param lp_extra: see ``lp_leaves``.
+    :param lp_after: see ``lp_leaves``.
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search.
@@ -309,6 +310,18 @@ def cell_offsets(
         low = pairs.lb.min(axis=0)
         level = low + level_fraction * np.maximum(0.0, np.where(
             np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
+        if leaves is not None and rounds >= lp_after:
+            # first bound the nodes the round would split by their LPs, within the LP's share
+            now = time.perf_counter()
+            spare = (lp_share * (now - t0) - leaves.report.seconds) / max(1e-9, 1.0 - lp_share)
+            if spare > 0.0:
+                leaves.tighten(pairs, min(t0 + time_limit, now + max(0.2, spare)), level)
+            pairs.prune()
+            if not pairs.n_alive:
+                break
+            low = pairs.lb.min(axis=0)
+            level = low + level_fraction * np.maximum(0.0, np.where(
+                np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
         chosen = np.nonzero(np.any(pairs.lb <= level, axis=1))[0]
         if len(chosen) > max_split:
             chosen = np.unique(np.concatenate([
@@ -329,13 +342,6 @@ def cell_offsets(
             if np.any(members.value < pairs.upper):
                 pairs.upper = np.minimum(pairs.upper, members.value)
                 pairs.prune()
-        if leaves is not None and pairs.n_alive:
-            end = t0 + time_limit
-            while (pairs.n_alive and time.perf_counter() < end
-                   and leaves.report.seconds <= lp_share * (time.perf_counter() - t0)):
-                if not leaves.tighten(pairs, end, extra=lp_extra):
-                    break
-            pairs.prune()
         if (attack and rounds % attack_every == 0 or leaves is not None) and pairs.n_alive \
                 and np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
             stopped_by = "gap"
