@@ -161,7 +161,9 @@ class LeafLPs:
         entry = self._cache[key]
         return np.ones(K, dtype=bool) if entry is None else entry[2]
 
-    def tighten(self, pairs, deadline: float, level: NDArray[np.float64]) -> int:
+    def tighten(
+        self, pairs, deadline: float, level: NDArray[np.float64], useful: bool = False
+    ) -> int:
         """One pass over the deciding nodes of ``pairs`` (a :class:`shield.verify.cells.
         _PairNodes`): the nodes whose bound lies at or below ``level`` in some direction (the
         ones the next round would split), most deciding first, each bounded by its LP in those
@@ -169,6 +171,9 @@ class LeafLPs:
 
         :param deadline: ``time.perf_counter()`` value to stop at (the bounds stay sound).
         :param level: ``(K,)`` per direction, the bound at or below which a node decides.
+        :param useful: bound each chosen node in every direction where it can still beat the
+            best member known (``lb <= pairs.upper``), so that a node closed in all of them is
+            pruned, not only in the directions it decides.
         :return: number of nodes whose LP was solved (0: nothing left to do).
         """
         if not pairs.n_alive:
@@ -183,7 +188,8 @@ class LeafLPs:
             if time.perf_counter() > deadline:
                 break
             a, b = int(pairs.pi[n]), int(pairs.pj[n])
-            ks = np.nonzero(below[n] & ~self.done(a, b, K))[0]
+            want = (lb[n] <= pairs.upper) if useful else below[n]
+            ks = np.nonzero(want & ~self.done(a, b, K))[0]
             if not len(ks):
                 continue
             got = self.bound(pairs.ci, pairs.cj, a, b, pairs.D, ks)

@@ -223,6 +223,7 @@ def cell_offsets(
     lp_leaves: bool = False,
     lp_share: float = 0.5,
     lp_after: int = 0,
+    lp_useful: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -262,6 +263,8 @@ def cell_offsets(
         Runs under the same ``time_limit``.
     :param lp_share: the LP phase runs while its seconds are below this share of the time spent.
     :param lp_after: see ``lp_leaves``.
+    :param lp_useful: the LP phase bounds each chosen node in every direction where it can still
+        beat a member (so that it can be pruned), not only in the ones it decides.
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search.
@@ -315,7 +318,8 @@ def cell_offsets(
             now = time.perf_counter()
             spare = (lp_share * (now - t0) - leaves.report.seconds) / max(1e-9, 1.0 - lp_share)
             if spare > 0.0:
-                leaves.tighten(pairs, min(t0 + time_limit, now + max(0.2, spare)), level)
+                leaves.tighten(pairs, min(t0 + time_limit, now + max(0.2, spare)), level,
+                               lp_useful)  # fmt: skip
             pairs.prune()
             if not pairs.n_alive:
                 break

@@ -171,3 +171,31 @@ def test_members_are_true_states_of_X_with_errors_within_eps():
     assert np.all(np.isinf(members.value))
     members.offer(s, e)
     np.testing.assert_allclose(members.value, D @ (s[0, 1, :2] - s[0, 0, :2]))
+
+
+def test_lp_leaves_raise_offsets_and_stay_below_the_exact_reference(reference):
+    """The LP phase on the deciding nodes (:mod:`shield.verify.cell_leaves`) raises offsets over
+    the same rounds of splitting, and every offset stays below the exact MILP minimum."""
+    system, nets, D, ref_min = reference_case(reference, "double_integrator_epoch15")
+    target = (system.collision.H, system.collision.d)
+    kw = dict(time_limit=60.0, samples=50_000, max_rounds=6, polish=False)
+    plain = cell_offsets(system, nets, 0, 1, D, target, **kw)
+    lp = cell_offsets(system, nets, 0, 1, D, target, lp_leaves=True, lp_share=0.9, **kw)
+    assert plain.leaves is None and lp.leaves is not None and lp.leaves.lps > 0
+    assert lp.leaves.raised + lp.leaves.infeasible > 0
+    assert np.all(lp.offsets <= ref_min + 1e-6), np.max(lp.offsets - ref_min)
+    assert np.sum(lp.offsets > plain.offsets + 1e-4) >= 1, lp.offsets - plain.offsets
+
+
+def test_vector_field_lp_leaves_contain_every_sampled_member(vf_pair):
+    """Falsification with the LP phase on: every sampled state that the real policies take into
+    the collision set lies inside the RBPOA (nodes dropped as LP-infeasible included)."""
+    system, nets = vf_pair
+    D = unit_directions(16)
+    res = cell_offsets(system, nets, 0, 1, D, (system.collision.H, system.collision.d),
+                       time_limit=5.0, samples=100_000, lp_leaves=True)  # fmt: skip
+    assert not res.empty and res.leaves is not None and res.leaves.lps > 0
+    pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(12))
+    assert len(pts) > 1_000
+    assert np.all(pts @ D.T >= res.offsets - 1e-9)
+    assert np.all(res.members_min >= res.offsets)
