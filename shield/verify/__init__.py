@@ -4,9 +4,10 @@ Rooms, from the ground up: :mod:`~shield.verify.uncertainty` (the noise model an
 :mod:`~shield.verify.bounds` and :mod:`~shield.verify.crown` (interval, LP and linear bounds),
 :mod:`~shield.verify.milp` (the pair MILP) and :mod:`~shield.verify.pair_bounds` (its neuron
 bounds), :mod:`~shield.verify.pieces` and :mod:`~shield.verify.search` (the per-direction MILPs),
-:mod:`~shield.verify.cell_boxes`, :mod:`~shield.verify.cell_members` and
-:mod:`~shield.verify.cells` (``method="cells"``), :mod:`~shield.verify.rbpua` (sampled
-under-approximations), :mod:`~shield.verify.rebar` (one pair: :func:`verify_pair`), and the run:
+:mod:`~shield.verify.cell_boxes`, :mod:`~shield.verify.cell_members`,
+:mod:`~shield.verify.cell_leaves` and :mod:`~shield.verify.cells` (``method="cells"``),
+:mod:`~shield.verify.rbpua` (sampled under-approximations), :mod:`~shield.verify.rebar` (one
+pair: :func:`verify_pair`), and the run:
 :mod:`~shield.verify.options`, :mod:`~shield.verify.inputs`, :mod:`~shield.verify.cache`,
 :mod:`~shield.verify.backends` and :mod:`~shield.verify.run` (:func:`run_verification`).
 It writes certificates (:mod:`shield.certificate`) and knows nothing of the runtime shield.
