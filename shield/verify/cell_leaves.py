@@ -62,10 +62,12 @@ class LeafLPs:
     :param i: first agent of the pair.
     :param j: second agent.
     :param target: ``(H, d)`` of the target.
-    :param cache_size: node models kept (least recently used dropped first).
+    :param cache_size: node models kept (least recently used dropped first; a split node's
+        model is never asked for again, its children being new cell pairs). A node proved empty
+        is closed by the search, so dropping its entry loses nothing.
     """
 
-    def __init__(self, system, networks, i: int, j: int, target, cache_size: int = 4000) -> None:
+    def __init__(self, system, networks, i: int, j: int, target, cache_size: int = 512) -> None:
         self.system, self.networks, self.i, self.j = system, list(networks), i, j
         self.target = (np.asarray(target[0], float), np.asarray(target[1], float))
         self.dlo, self.dhi = measurement_domain(system)

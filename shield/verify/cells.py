@@ -27,6 +27,12 @@ close within minutes) and buys little. This module bounds each agent on its own:
   them in any direction is dropped. The search stops at the time budget, when every offset is within
   ``gap`` of a member, or when the deciding cells are tiny.
 
+Optionally (``lp_leaves``), before each round the nodes it would split are bounded by the LP
+relaxation of the pair model over the node (:mod:`shield.verify.cell_leaves`: both policies and
+the target in one LP, one cached HiGHS model per node for all its directions); a node whose LP is
+infeasible is dropped for every direction. It is off by default: on ``vector-field-10`` it costs
+more splitting rounds than it gains (see that module and docs/verify.md).
+
 Every step of this is a relaxation, so the offsets are sound at every moment of the search; the
 constraint ``next_state_in_domain`` is not used (dropping it only enlarges the set). The bounds
 are looser than the MILP's where a policy depends strongly on the other agent (the two-agent RVO
