@@ -27,6 +27,12 @@ close within minutes) and buys little. This module bounds each agent on its own:
   them in any direction is dropped. The search stops at the time budget, when every offset is within
   ``gap`` of a member, or when the deciding cells are tiny.
 
+Optionally (``lp_leaves``), before each round the nodes it would split are bounded by the LP
+relaxation of the pair model over the node (:mod:`shield.verify.cell_leaves`: both policies and
+the target in one LP, one cached HiGHS model per node for all its directions); a node whose LP is
+infeasible is dropped for every direction. It is off by default: on ``vector-field-10`` it costs
+more splitting rounds than it gains (see that module and docs/verify.md).
+
 Every step of this is a relaxation, so the offsets are sound at every moment of the search; the
 constraint ``next_state_in_domain`` is not used (dropping it only enlarges the set). The bounds
 are looser than the MILP's where a policy depends strongly on the other agent (the two-agent RVO
@@ -47,6 +53,7 @@ from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
 from shield.verify.cell_boxes import AgentCells, GrowingRows
+from shield.verify.cell_leaves import LeafLPs, LeafReport
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
 from shield.verify.rbpua import sample_states
 
@@ -74,6 +81,7 @@ class CellSearchResult:
         ``"min_width"`` (the deciding cells are tiny) or ``"rounds"``.
     :param members: per direction, the best member found as ``(state, error)`` (``(N, nx)``
         each; ``None``: none found).
+    :param leaves: what the LP phase on the deciding nodes did (``None``: it was off).
     """
 
     offsets: NDArray[np.float64]
@@ -85,6 +93,7 @@ class CellSearchResult:
     seconds: float
     stopped_by: str
     members: tuple[tuple[NDArray[np.float64], NDArray[np.float64]] | None, ...] = ()
+    leaves: LeafReport | None = None
 
 
 class _PairNodes:
@@ -217,6 +226,10 @@ def cell_offsets(
     attack_every: int = 5,
     gap: float = 1e-3,
     polish: bool = True,
+    lp_leaves: bool = False,
+    lp_share: float = 0.5,
+    lp_after: int = 0,
+    lp_useful: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -247,6 +260,17 @@ def cell_offsets(
         over the linear pieces of the two policies (:class:`shield.verify.pieces.PieceSearch`, LPs
         of the pair's exact model). It finds members only, so it tightens ``members_min`` (and the
         pruning against it), never the offsets' soundness.
+    :param lp_leaves: before each splitting round (from round ``lp_after`` on), bound the nodes
+        it would split (the lowest first, in the directions they decide) by the LP relaxation of
+        the pair model over the node (:class:`shield.verify.cell_leaves.LeafLPs`: one cached
+        HiGHS model per node shared by its directions). A node whose LP is infeasible is dropped
+        for every direction, trusting HiGHS's infeasibility as the bound tightening does;
+        otherwise the rigorous weak-duality bound raises the node's bound in those directions.
+        Runs under the same ``time_limit``.
+    :param lp_share: the LP phase runs while its seconds are below this share of the time spent.
+    :param lp_after: see ``lp_leaves``.
+    :param lp_useful: the LP phase bounds each chosen node in every direction where it can still
+        beat a member (so that it can be pruned), not only in the ones it decides.
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search.
@@ -276,6 +300,7 @@ def cell_offsets(
         pairs.upper = members.value.copy()
     pairs.add(np.repeat(idx[0], len(idx[1])), np.tile(idx[1], len(idx[0])))  # all grid pairs
     rounds, stopped_by, reported = 0, "rounds", 0
+    leaves = LeafLPs(system, networks, i, j, (H, d)) if lp_leaves else None
 
     def report(done: int) -> None:
         nonlocal reported
@@ -294,6 +319,19 @@ def cell_offsets(
         low = pairs.lb.min(axis=0)
         level = low + level_fraction * np.maximum(0.0, np.where(
             np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
+        if leaves is not None and rounds >= lp_after:
+            # first bound the nodes the round would split by their LPs, within the LP's share
+            now = time.perf_counter()
+            spare = (lp_share * (now - t0) - leaves.report.seconds) / max(1e-9, 1.0 - lp_share)
+            if spare > 0.0:
+                leaves.tighten(pairs, min(t0 + time_limit, now + max(0.2, spare)), level,
+                               lp_useful)  # fmt: skip
+            pairs.prune()
+            if not pairs.n_alive:
+                break
+            low = pairs.lb.min(axis=0)
+            level = low + level_fraction * np.maximum(0.0, np.where(
+                np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
         chosen = np.nonzero(np.any(pairs.lb <= level, axis=1))[0]
         if len(chosen) > max_split:
             chosen = np.unique(np.concatenate([
@@ -314,9 +352,10 @@ def cell_offsets(
             if np.any(members.value < pairs.upper):
                 pairs.upper = np.minimum(pairs.upper, members.value)
                 pairs.prune()
-            if np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
-                stopped_by = "gap"
-                break
+        if (attack and rounds % attack_every == 0 or leaves is not None) and pairs.n_alive \
+                and np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
+            stopped_by = "gap"
+            break
     report(len(D))
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
@@ -325,4 +364,5 @@ def cell_offsets(
     return CellSearchResult(
         offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
         rounds, time.perf_counter() - t0, stopped_by, best,
+        None if leaves is None else leaves.report,
     )  # fmt: skip
