@@ -76,30 +76,53 @@ class LeafLPs:
         self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()
         self.report = LeafReport()
 
-    def _model(self, ci, cj, a: int, b: int) -> PairModel:
-        """The LP relaxation of the pair model over node ``(a, b)`` (a superset of its states)."""
+    def node_model(self, ci, cj, a: int, b: int, *, relax: bool = True) -> PairModel:
+        """The pair model over node ``(a, b)`` (a superset of its states): its LP relaxation, or
+        with ``relax=False`` the MILP (``ci``, ``cj``: the search's
+        :class:`~shield.verify.cell_boxes.AgentCells`).
+
+        A cell bounds its agent's own measurement error, so the measured box of a policy's input
+        is the cells' ``clip(s + e)`` on the components whose error a cell bounds and the whole
+        measurement domain elsewhere: with one shared measurement, the own components of both
+        ``i`` and ``j``; with independent measurements, each policy's own agent only (its view of
+        the partner has a noise draw of its own, which no cell bounds)."""
         system, nx = self.system, self.system.state_dim
         s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
-        y_lo, y_hi = self.dlo.copy(), self.dhi.copy()
+        own_box = {}
         for agent, cell, idx in ((self.i, ci, a), (self.j, cj, b)):
             own = slice(agent * nx, (agent + 1) * nx)
             s_lo[own], s_hi[own] = cell.lo[idx, :nx], cell.hi[idx, :nx]
-            y_lo[own] = np.clip(cell.lo[idx, :nx] + cell.lo[idx, nx:], self.dlo[own], self.dhi[own])
-            y_hi[own] = np.clip(cell.hi[idx, :nx] + cell.hi[idx, nx:], self.dlo[own], self.dhi[own])
-        y_lo -= 1e-12 * (1 + np.abs(y_lo))  # the rounding of s + e
-        y_hi += 1e-12 * (1 + np.abs(y_hi))
+            own_box[agent] = (
+                own,
+                np.clip(cell.lo[idx, :nx] + cell.lo[idx, nx:], self.dlo[own], self.dhi[own]),
+                np.clip(cell.hi[idx, :nx] + cell.hi[idx, nx:], self.dlo[own], self.dhi[own]),
+            )
+        shared = system.measurement == "shared"
+        seen = {}  # agent -> the box of its policy's input
+        for ag in (self.i, self.j):
+            y_lo, y_hi = self.dlo.copy(), self.dhi.copy()
+            for other in (self.i, self.j) if shared else (ag,):
+                own, lo, hi = own_box[other]
+                y_lo[own], y_hi[own] = lo, hi
+            y_lo -= 1e-12 * (1 + np.abs(y_lo))  # the rounding of s + e
+            y_hi += 1e-12 * (1 + np.abs(y_hi))
+            seen[ag] = (y_lo, y_hi)
         region = Region(s_lo, s_hi, cj.lo[b, :2] - ci.hi[a, :2], cj.hi[b, :2] - ci.lo[a, :2])
         bounds = {}
         for ag in (self.i, self.j):
             net = self.networks[ag]
+            y_lo, y_hi = seen[ag]
             ib = interval_bounds(net.weights, net.biases, y_lo, y_hi)
             lb = linear_bounds(net, y_lo[None], y_hi[None])
             bounds[ag] = [(np.maximum(lo, cl[0]), np.maximum(np.minimum(hi, ch[0]),
                                                              np.maximum(lo, cl[0])))
                           for (lo, hi), (cl, ch) in zip(ib, lb, strict=True)]  # fmt: skip
         model = PairModel(system, self.networks, self.i, self.j, self.target, bounds,
-                          relax=True, region=region)  # fmt: skip
-        for y in model.y:  # the measured boxes of the node (the bounds above hold only there)
+                          relax=relax, region=region)  # fmt: skip
+        # the measured boxes (the bounds above hold only there): one measurement seen by both
+        # policies, or the measurement of i then that of j (PairModel's order)
+        for y, ag in zip(model.y, (self.i, self.j), strict=False):
+            y_lo, y_hi = seen[ag]
             model.arrays["col_lo"][y] = np.maximum(model.arrays["col_lo"][y], y_lo)
             model.arrays["col_hi"][y] = np.minimum(model.arrays["col_hi"][y], y_hi)
         return model
@@ -109,7 +132,7 @@ class LeafLPs:
         if key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
-        model = self._model(ci, cj, a, b)
+        model = self.node_model(ci, cj, a, b)
         h = new_highs()
         model.attach(h)
         self.report.models += 1

@@ -199,3 +199,55 @@ def test_vector_field_lp_leaves_contain_every_sampled_member(vf_pair):
     assert len(pts) > 1_000
     assert np.all(pts @ D.T >= res.offsets - 1e-9)
     assert np.all(res.members_min >= res.offsets)
+
+
+@pytest.mark.parametrize("measurement", ["shared", "independent"])
+def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement):
+    """The node LP (:mod:`shield.verify.cell_leaves`) is a relaxation of its node: for true
+    states and errors in the node's cells, measured as the system measures them (with
+    independent measurements, each policy's view of its partner has a noise draw no cell
+    bounds), the measured inputs lie in the model's measured columns and the first layer's
+    pre-activations in its neuron bounds."""
+    from dataclasses import replace
+
+    from shield.verify.cell_boxes import AgentCells
+    from shield.verify.cell_leaves import LeafLPs
+    from shield.verify.uncertainty import noise_radius
+
+    system, nets, D, _ = reference_case(reference, "double_integrator_epoch15")
+    system = replace(system, measurement=measurement)
+    nx, i, j = system.state_dim, 0, 1
+    cells = [AgentCells(system, nets[a], a, D) for a in (i, j)]
+    rng = np.random.default_rng(3)
+    r = noise_radius(system).reshape(system.n_agents, nx)
+    for a, cell in zip((i, j), cells, strict=True):  # cells with narrow error boxes (split ones)
+        centre = rng.uniform(system.x_low[a] + 0.5, system.x_high[a] - 0.5, size=(6, nx))
+        sign = rng.choice([-1.0, 1.0], size=(6, nx))
+        e_lo = np.where(r[a] > 1e-6, sign * 0.2 * r[a], -r[a])
+        e_hi = np.where(r[a] > 1e-6, e_lo + 0.1 * r[a], r[a])
+        cell.add(np.hstack([centre - 0.25, e_lo]), np.hstack([centre + 0.25, e_hi]))
+    leaves = LeafLPs(system, nets, i, j, (system.collision.H, system.collision.d))
+    checked = 0
+    for a, b in zip(range(6), range(6), strict=True):
+        model = leaves.node_model(cells[0], cells[1], int(a), int(b))
+        lo, hi = model.arrays["col_lo"], model.arrays["col_hi"]
+        for _ in range(200):
+            s = rng.uniform(system.x_low, system.x_high)
+            e = [rng.uniform(-1.0, 1.0, size=s.shape) * system.eps for _ in "ij"]
+            for slot, (agent, cell, c) in enumerate(((i, cells[0], a), (j, cells[1], b))):
+                s[agent] = rng.uniform(cell.lo[c, :nx], cell.hi[c, :nx])
+                own = rng.uniform(cell.lo[c, nx:], cell.hi[c, nx:])
+                for view in (e if measurement == "shared" else e[slot : slot + 1]):
+                    view[agent] = np.clip(own, -system.eps[agent], system.eps[agent])
+            views = [system.clip_state(s + ev).reshape(-1) for ev in e]
+            if measurement == "shared":
+                views = [views[0], views[0]]
+            for slot, agent in enumerate((i, j)):
+                cols = model.y[min(slot, len(model.y) - 1)]
+                y = views[slot]
+                assert np.all(lo[cols] <= y) and np.all(y <= hi[cols]), (measurement, slot)
+                pre = nets[agent].weights[0] @ y + nets[agent].biases[0]
+                z = model.nets[agent].z[0]
+                assert np.all(lo[z] - 1e-9 <= pre) and np.all(pre <= hi[z] + 1e-9)
+            checked += 1
+    assert checked == 1200
