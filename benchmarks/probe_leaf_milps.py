@@ -72,8 +72,8 @@ def main() -> None:
             t = time.perf_counter()
             model = leaves.node_model(nodes.ci, nodes.cj, nodes.pi[n], nodes.pj[n], relax=False)
             out = DirectionSolver(model, opts).solve(D[k])
-            rows.append((time.perf_counter() - t, model.n_binaries, lb[n, k], out.dual_bound,
-                         out.status))  # fmt: skip
+            value = np.inf if out.status == "infeasible" else out.dual_bound  # nothing reaches
+            rows.append((time.perf_counter() - t, model.n_binaries, lb[n, k], value, out.status))
         secs = [r[0] for r in rows]
         closed = sum(r[3] >= up[k] - 1e-3 for r in rows)
         print(f"direction {k}: {len(rows)} lowest leaves, binaries {min(r[1] for r in rows)}-"
