@@ -31,10 +31,11 @@ where ``dist`` is the L2 distance of the agent's position to its goal.
 Resetting is explicit: the core never auto-resets. A vectorised wrapper calls
 ``reset(mask=done)`` after reading the terminal observations it needs.
 
-A step is the dynamics (:meth:`MultiAgentSystem.step`, numpy), one draw of the measurement noise
-from :attr:`BatchedCore.rng`, then one compiled loop (:func:`rebar_env.kernels.step`) for the
-measurement, the observations, the flags, the rewards and the episode ends: the same numbers,
-bit for bit, as the numpy operations it replaced, in one call instead of about fifty.
+A step is one compiled call (:func:`rebar_env.kernels.advance`) for the controls' clip, the
+dynamics (the operations of :meth:`MultiAgentSystem.step`), the measurement with the noise drawn
+from :attr:`BatchedCore.rng`, the observations, the flags, the rewards and the episode ends: the
+same numbers, bit for bit, as the numpy operations it replaced, in one call instead of about
+fifty.
 """
 
 from __future__ import annotations
@@ -51,6 +52,10 @@ from rebar_env.system import MEASUREMENT_MODELS, MultiAgentSystem
 __all__ = ["BatchedCore", "RewardConfig", "as_generator"]
 
 _POS = slice(0, 2)
+_BLOCK_BYTES = 256 * 1024
+"""About the size of a block of per-step arrays (at least one row, at most 1,024)."""
+_NOISE_AHEAD = 64
+"""Rows of measurement noise a step draws at once (with a generator that can step back)."""
 
 
 def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
@@ -164,7 +169,7 @@ class BatchedCore:
         self.max_steps = int(max_steps)
         self.terminate_on_collision = bool(terminate_on_collision)
         self.reward_config = rewards
-        self.rng = as_generator(rng)
+        self._rng = as_generator(rng)
 
         sys_ = self.system
         n = sys_.n_agents
@@ -194,48 +199,147 @@ class BatchedCore:
         facets, offsets = f64(sys_.collision.H).reshape(-1, 2), f64(sys_.collision.d).reshape(-1)
         pair_i = np.ascontiguousarray(self._pair_i, dtype=np.int64)
         pair_j = np.ascontiguousarray(self._pair_j, dtype=np.int64)
-        self._k_u_low, self._k_u_high = f64(sys_.u_low), f64(sys_.u_high)
-        self._k_measure = (self._has_noise, f64(sys_.eps), low, high)
-        self._k_flags = (f64(self.goals), self._goal_radius, low, high, pair_i, pair_j, facets,
-                         offsets, kernels.facet_kinds(facets))  # fmt: skip
-        self._k_step = self._k_measure + self._k_flags[:2] + self._k_flags[4:]
         self._no_noise = np.zeros((1, 1, 1, 1))  # the kernels' noise argument without noise
-        self._no_obs = np.zeros((1, 1, 1), dtype=np.float32)
+        self._all_envs = np.arange(self.batch_size, dtype=np.int64)
+        # The packed constants of kernels.advance (see its CF_* and CI_* positions).
+        rc = self.reward_config
+        a_t = np.broadcast_to(np.swapaxes(sys_.A, -1, -2), (n, 4, 4))
+        b_t = np.broadcast_to(np.swapaxes(sys_.B, -1, -2), (n, 2, 4))
+        c = np.broadcast_to(sys_.c, (n, 4))
+        parts = (sys_.u_low, sys_.u_high, a_t, b_t, c, sys_.eps, low, high, self.goals, facets,
+                 offsets)  # fmt: skip
+        head = [self._goal_radius, rc.progress_weight, rc.collision_penalty, rc.control_cost]
+        self._cf = np.concatenate([np.array(head)] + [f64(q).reshape(-1) for q in parts])
+        head_i = [self.batch_size, n, self.n_measurements, self.n_pairs, facets.shape[0],
+                  int(self._has_noise), self.max_steps, int(self.terminate_on_collision)]
+        self._ci = np.concatenate(
+            [np.array(head_i, dtype=np.int64), pair_i, pair_j, kernels.facet_kinds(facets)]
+        )
 
         b = self.batch_size
-        # Every step's arrays are new ones, sliced from blocks of ``_pool_len`` steps (at most
-        # 64 KiB a block; one np.empty per block instead of twelve per step).
-        self._specs = (
-            ((b, n, 2), np.float64),  # last_control
-            ((b, self.n_measurements, n, 4), np.float64),  # measured
-            ((b, n, self.obs_dim), np.float32),  # observations
-            ((b, n), np.float64),  # goal distances
-            ((b, n), np.bool_),  # goal_reached
-            ((b, self.n_pairs), np.bool_),  # pair_collided
-            ((b, n), np.bool_),  # collided
-            ((b, n), np.bool_),  # out_of_domain
-            ((b, n), np.float64),  # rewards
-            ((b,), np.bool_),  # terminated
-            ((b,), np.bool_),  # truncated
-            ((b,), np.int64),  # steps
-        )
-        per_step = sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in self._specs)
-        self._pool_len = max(1, min(64, 65536 // per_step))
-        self._pool: list[NDArray[Any]] = []
-        self._slot = self._pool_len  # the first step allocates a block
-        self.state = np.zeros((b, n, 4))
-        self.measured = np.zeros((b, self.n_measurements, n, 4))
-        self.last_control = np.zeros((b, n, 2))
-        self.rewards = np.zeros((b, n))
-        self.goal_reached = np.zeros((b, n), dtype=bool)
-        self.pair_collided = np.zeros((b, self.n_pairs), dtype=bool)
-        self.collided = np.zeros((b, n), dtype=bool)
-        self.out_of_domain = np.zeros((b, n), dtype=bool)
-        self.terminated = np.zeros(b, dtype=bool)
-        self.truncated = np.zeros(b, dtype=bool)
-        self.steps = np.zeros(b, dtype=np.int64)
-        self._dist = np.zeros((b, n))
+        # Every step's arrays are new ones: row k of blocks of ``_pool_len`` rows, about 256 KiB
+        # a block, so a step allocates nothing and arrays handed out earlier keep their values.
+        m = self.n_measurements
+        self._frow = kernels.float_row_layout(b, n, m)
+        self._brow = kernels.bool_row_layout(b, n, self.n_pairs)
+        self._f_width = sum(int(np.prod(s)) for _, s in self._frow.values())
+        self._b_width = sum(int(np.prod(s)) for _, s in self._brow.values())
+        noise_size = b * m * n * 4 if self._has_noise else 0
+        per_step = (self._f_width + noise_size + b) * 8 + self._b_width + b * n * self.obs_dim * 4
+        self._pool_len = max(1, min(1024, _BLOCK_BYTES // per_step))
+        # every view of a block: (table, name, offset, size, shape)
+        self._view_specs = [
+            (t, name, offset, int(np.prod(shape)), shape)
+            for t, layout in ((0, self._frow), (1, self._brow))
+            for name, (offset, shape) in layout.items()
+        ]
+        self._rew_out = np.zeros(n)  # environment 0's rewards and flags of the last step
+        self._flags_out = np.zeros(2 + 3 * n, dtype=bool)
+        self._noise_shape = (b, m, n, 4)
+        self._noise_size = noise_size
+        self._k = 0
+        self._new_block(first=True)
+        self.rng = self._rng  # sets how a refused step steps the generator back
         self._ready = False
+
+    # -- the blocks of per-step arrays ----------------------------------------------------------
+    def _new_block(self, first: bool = False) -> None:
+        """Make a new block of ``_pool_len`` rows the current one (zeros for the first, whose
+        row 0 is the state before the first reset), with the views of every per-step array over
+        its rows. The caller sets :attr:`_k`; the step that moves to a new block reads the last
+        row of the block before (nothing is copied)."""
+        rows = self._pool_len
+        b, n = self.batch_size, self.n_agents
+        new = np.zeros if first else np.empty  # every row is written before it is read
+        frows, brows = new((rows, self._f_width)), new((rows, self._b_width), bool)
+        orows = new((rows, b, n, self.obs_dim), dtype=np.float32)
+        srows = new((rows, b), dtype=np.int64)
+        self._frows, self._brows, self._orows, self._srows = frows, brows, orows, srows
+        tables = (frows, brows)
+        views = {
+            name: tables[t][:, offset : offset + size].reshape(rows, *shape)
+            for t, name, offset, size, shape in self._view_specs
+        }
+        self._views = views
+        self._v_state, self._v_measured = views["state"], views["measured"]
+        # the noise of each row's step, drawn ahead (rows up to _noise_to) where the generator
+        # can step back (see :attr:`rng`), else one row per step
+        self._noise_rows = np.empty((rows, *self._noise_shape)) if self._noise_size else None
+        self._noise_to = -1
+        self._kernel_args = (self._cf, self._ci, frows, brows, orows, srows, self._rew_out,
+                             self._flags_out)  # fmt: skip
+
+    def _next_row(self) -> tuple[int, tuple[NDArray[Any], ...], int]:
+        """The row the next reset writes (in a new block when this one is full), the current
+        row's tables ``(frows, brows, orows, srows)`` and its index."""
+        prev = (self._frows, self._brows, self._orows, self._srows)
+        prev_k = self._k
+        k = prev_k + 1
+        if k == self._pool_len:
+            self._sync_rng()
+            self._new_block()
+            k = 0
+        return k, prev, prev_k
+
+    # -- the current per-step arrays (views of the current row: treat them as read-only) --------
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """The true joint states ``(B, N, 4)``."""
+        return self._v_state[self._k]
+
+    @property
+    def measured(self) -> NDArray[np.float64]:
+        """The measurements ``(B, M, N, 4)``."""
+        return self._v_measured[self._k]
+
+    @property
+    def last_control(self) -> NDArray[np.float64]:
+        """The clipped controls of the last step ``(B, N, 2)`` (zeros after a reset)."""
+        return self._views["control"][self._k]
+
+    @property
+    def rewards(self) -> NDArray[np.float64]:
+        """The rewards of the last step ``(B, N)``."""
+        return self._views["rewards"][self._k]
+
+    @property
+    def goal_reached(self) -> NDArray[np.bool_]:
+        """Agents within ``goal_radius`` of their goals ``(B, N)``."""
+        return self._views["goal_reached"][self._k]
+
+    @property
+    def pair_collided(self) -> NDArray[np.bool_]:
+        """Pairs whose relative position is in the collision set ``(B, P)``."""
+        return self._views["pair_collided"][self._k]
+
+    @property
+    def collided(self) -> NDArray[np.bool_]:
+        """Agents in at least one colliding pair ``(B, N)``."""
+        return self._views["collided"][self._k]
+
+    @property
+    def out_of_domain(self) -> NDArray[np.bool_]:
+        """Agents whose true state is outside X ``(B, N)``."""
+        return self._views["out_of_domain"][self._k]
+
+    @property
+    def terminated(self) -> NDArray[np.bool_]:
+        """Episodes that terminated at the last step ``(B,)``."""
+        return self._views["terminated"][self._k]
+
+    @property
+    def truncated(self) -> NDArray[np.bool_]:
+        """Episodes truncated at the last step ``(B,)``."""
+        return self._views["truncated"][self._k]
+
+    @property
+    def steps(self) -> NDArray[np.int64]:
+        """Steps taken in the current episodes ``(B,)``."""
+        return self._srows[self._k]
+
+    @property
+    def _dist(self) -> NDArray[np.float64]:
+        return self._views["dist"][self._k]
 
     # -- observation helpers ------------------------------------------------------------------
     @property
@@ -265,17 +369,6 @@ class BatchedCore:
     def done(self) -> NDArray[np.bool_]:
         """``terminated | truncated``, shape ``(B,)``."""
         return self.terminated | self.truncated
-
-    # -- measurement --------------------------------------------------------------------------
-    def _measure(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``clip(x + e * eps, X)`` with ``e`` uniform in ``[-1, 1]``: ``(b, M, N, 4)`` (``e`` is
-        drawn as ``rng.uniform(-1, 1)`` draws it: ``-1 + 2 rng.random()``)."""
-        shape = (x.shape[0], self.n_measurements, self.n_agents, 4)
-        noise = self.rng.random(shape) if self._has_noise else self._no_noise
-        out = np.empty(shape)
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        self._kernels.measure(x, noise, *self._k_measure, out, self._no_obs, False)
-        return out
 
     # -- episode control ----------------------------------------------------------------------
     def reset(
@@ -322,26 +415,24 @@ class BatchedCore:
                 ) from None
             if not np.all(np.isfinite(x0)):
                 raise ValueError("initial_state: contains NaN or infinite values")
-        # Replace (never mutate) the per-step arrays, so arrays handed out earlier stay valid.
-        names = ("last_control", "rewards", "terminated", "truncated", "steps")
-        if mask is None:  # every environment: new arrays outright
-            self.state, self.measured = x0, self._measure(x0)  # x0 is a new float64 array
-            for name in names:
-                old = getattr(self, name)
-                setattr(self, name, np.zeros(old.shape, dtype=old.dtype))
-        else:
-            state = self.state.copy()
-            state[idx] = x0
-            measured = self.measured.copy()
-            measured[idx] = self._measure(x0)
-            self.state, self.measured = state, measured
-            for name in names:
-                arr = getattr(self, name).copy()
-                arr[idx] = 0
-                setattr(self, name, arr)
-        self._dist = self._update_flags(self.state)
+        # A new row (never mutate one: arrays handed out earlier keep their values).
+        k, prev, prev_k = self._next_row()
+        if mask is None:
+            envs = self._all_envs
+        else:  # the environments not reset keep everything of the current row
+            envs = idx
+            for table, old in zip((self._frows, self._brows, self._orows, self._srows), prev,
+                                  strict=True):  # fmt: skip
+                table[k] = old[prev_k]
+        noise = self._draw_noise((count, self.n_measurements, self.n_agents, 4))
+        self._kernels.restart(k, envs, np.ascontiguousarray(x0), noise, *self._kernel_args)
+        self._k = k
         self._ready = True
-        return self.observations
+        return self._orows[k]
+
+    def _draw_noise(self, shape: tuple[int, ...]) -> NDArray[np.float64]:
+        """Uniform ``[0, 1)`` draws for a measurement of ``shape`` (none without noise)."""
+        return self.rng.random(shape) if self._has_noise else self._no_noise
 
     # -- the step -----------------------------------------------------------------------------
     def next_state(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -402,32 +493,72 @@ class BatchedCore:
         return obs, self.rewards, self.terminated, self.truncated, self.info()
 
     def _advance_arrays(self, u: NDArray[np.float64]) -> NDArray[np.float32]:
-        """:meth:`_advance` without building ``info``: updates every per-step array (each a new
-        one) and returns the observations ``(B, N, D)``."""
-        kernels = self._kernels
-        k = self._slot
-        if k == self._pool_len:
-            self._pool = [np.empty((self._pool_len, *shape), dtype) for shape, dtype in self._specs]
+        """:meth:`_advance` without building ``info``: writes a new row of every per-step array
+        and returns the observations ``(B, N, D)``. ``u`` must be finite (the kernel refuses
+        anything else with a ``ValueError``)."""
+        if self._advance_row(u) < 0:
+            raise ValueError("actions: NaN or infinite control")
+        return self._orows[self._k]
+
+    def _advance_row(self, u: NDArray[np.float64]) -> int:
+        """One step (:func:`rebar_env.kernels.advance`) from controls ``u``, a C-contiguous
+        float64 ``(B, N, 2)`` array; returns the new row, or ``-1`` (nothing changed) when a
+        control is NaN or infinite. ``_rew_out`` and ``_flags_out`` then hold environment 0's
+        rewards and flags."""
+        prev_k = self._k
+        pf, ps = self._frows, self._srows  # the current row's tables: what the step reads
+        k = prev_k + 1
+        if k == self._pool_len:  # a new block; refuse before making it, not after
+            if not self._kernels.all_finite(u):
+                return -1
+            self._new_block()
             k = 0
-        self._slot = k + 1
-        uc, measured, obs, dist, goal, pc, col, ood, rew, term, trunc, steps = [
-            p[k] for p in self._pool
-        ]
-        kernels.clip(u, self._k_u_low, self._k_u_high, uc)  # == system.clip_control(u)
-        u = uc
-        x = np.ascontiguousarray(self.system.step(self.state, u, clipped=True))
-        shape = measured.shape
-        noise = self.rng.random(shape) if self._has_noise else self._no_noise
-        rc = self.reward_config
-        kernels.step(x, u, noise, *self._k_step, self._dist, self.steps,
-                     rc.progress_weight, rc.collision_penalty, rc.control_cost, self.max_steps,
-                     self.terminate_on_collision,
-                     measured, obs, dist, goal, pc, col, ood, rew, term, trunc, steps)  # fmt: skip
-        self.state, self.last_control, self.measured = x, u, measured
-        self.goal_reached, self.pair_collided, self.collided = goal, pc, col
-        self.out_of_domain, self._dist, self.rewards, self.steps = ood, dist, rew, steps
-        self.terminated, self.truncated = term, trunc
-        return obs
+        noise_rows = self._noise_rows
+        if noise_rows is None:
+            noise = self._no_noise
+        elif not self._can_rewind:  # a generator that cannot step back: test before drawing
+            if not self._kernels.all_finite(u):
+                return -1
+            noise = noise_rows[k]
+            self._rng.random(out=noise)
+        else:
+            if k > self._noise_to:  # draw the next rows' noise at once
+                end = min(k + _NOISE_AHEAD, self._pool_len)
+                self._rng.random(out=noise_rows[k:end])
+                self._noise_to = end - 1
+            noise = noise_rows[k]
+        if not self._kernels.advance(k, u, noise, *self._kernel_args, pf, ps, prev_k):
+            return -1  # a refused step uses no noise: row k's draw waits for the next step
+        self._k = k
+        return k
+
+    def _sync_rng(self) -> None:
+        """Step the generator back over the noise drawn ahead and not used yet, so that it stands
+        where drawing one row per step would have left it."""
+        ahead = self._noise_to - self._k
+        if ahead > 0:
+            self._rng.bit_generator.advance(2**128 - ahead * self._noise_size)
+            self._noise_to = self._k
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """The generator of starts and measurement noise.
+
+        Steps draw their noise from it a few dozen rows ahead (one call instead of one per step)
+        when it can step back (PCG64, numpy's default); reading this attribute steps it back
+        over the draws not used yet, so it stands exactly where one draw per step would have
+        left it. (A reference kept from earlier and drawn from between steps sees the draws
+        ahead too: the noise is then as random, but not the same numbers.)
+        """
+        self._sync_rng()
+        return self._rng
+
+    @rng.setter
+    def rng(self, value: np.random.Generator) -> None:
+        self._sync_rng()  # the generator replaced (or set again) stands where it should
+        self._rng = value
+        # PCG64 steps back by going 2**128 - k draws forward (its period)
+        self._can_rewind = isinstance(value.bit_generator, (np.random.PCG64, np.random.PCG64DXSM))
 
     def info(self) -> dict[str, NDArray[Any]]:
         """The current per-step arrays (see :meth:`step`)."""
@@ -477,19 +608,6 @@ class BatchedCore:
                 out &= le
         assert out is not None
         return out
-
-    def _update_flags(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Recompute goal / collision / domain flags (new arrays); return the goal distances
-        ``(B, N)`` (L2, by ``hypot``: no overflow for agents far away)."""
-        b, n = x.shape[0], self.n_agents
-        dist = np.empty((b, n))
-        goal, col, ood = (np.empty((b, n), dtype=bool) for _ in range(3))
-        pc = np.empty((b, self.n_pairs), dtype=bool)
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        self._kernels.flags(x, *self._k_flags, dist, goal, pc, col, ood)
-        self.goal_reached, self.pair_collided, self.collided = goal, pc, col
-        self.out_of_domain = ood
-        return dist
 
     def __repr__(self) -> str:
         return (

@@ -26,6 +26,7 @@ from rebar_env.core import BatchedCore, RewardConfig
 from rebar_env.rendering import Renderer
 from rebar_env.scenarios import SCENARIOS, Scenario, make_scenario
 from rebar_env.system import MEASUREMENT_MODELS
+from rebar_env.unrolled import control_gatherer, dict_builder
 
 StepReturn = tuple[
     dict[str, NDArray[np.float32]],
@@ -228,7 +229,11 @@ class RebarParallelEnv(ParallelEnv):
             render_fps=self.metadata["render_fps"],
         )
         self._action_buf = np.zeros((1, n, 2))
+        self._action_row = self._action_buf[0]
         self._all_finite = self.core._kernels.all_finite  # compiled: no NaN or inf in (1, N, 2)
+        self._build_dicts = dict_builder(self.possible_agents)
+        self._gather = control_gatherer(self.possible_agents)
+        self._zero_rewards = [0.0] * n
         self._np_random: np.random.Generator | None = None
         self._np_random_seed: int | None = None
 
@@ -273,7 +278,9 @@ class RebarParallelEnv(ParallelEnv):
         if self.render_mode is not None:
             self.renderer.record(self.core.state[0])
         observations = dict(zip(self.agents, obs[0], strict=False))  # N rows for N agents
-        infos = self._infos()
+        core = self.core
+        flags = core._flags_out.tolist()  # the reset's flags (as after a step)
+        infos = self._build_dicts(obs[0], self._zero_rewards, flags, core.state[0].copy())[4]
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -290,24 +297,30 @@ class RebarParallelEnv(ParallelEnv):
         """
         if not self.agents:
             raise RuntimeError("step: the episode has ended (or never started); call reset()")
-        return self.step_array(self.action_array(actions))
+        if not self._gather(actions, self._action_row):  # not the common case: check it all
+            as_controls(actions, self.possible_agents, out=self._action_row, finite=False)
+        k = self.core._advance_row(self._action_buf)  # -1: a NaN or infinite control
+        if k < 0:
+            raise nonfinite_error(self._action_row, self.possible_agents)
+        return self._outputs(k)
 
     # -- the array level (for wrappers that hold the controls as an array) --------------------
     def action_array(self, actions: dict[str, Any]) -> NDArray[np.float64]:
         """The validated controls of an action dict, ``(1, N, 2)`` float64 in agent order.
 
-        The one place that checks actions (:meth:`step` calls it; a wrapper that builds its own
-        array calls it to raise the same errors). The result is the env's own buffer, which the
-        next call overwrites: copy it to keep it.
+        The checks of :meth:`step` (which makes the same :func:`~rebar_env.actions.as_controls`
+        call and leaves the NaN/inf test to the compiled step), for a wrapper that builds its own
+        array and must raise the same errors. The result is the env's own buffer, which the next
+        call overwrites: copy it to keep it.
 
         :param actions: one control ``(2,)`` per agent.
         :raises ValueError: a missing or unknown agent, a wrong shape, complex, string or
             other non-real values, NaN or inf (naming it; :func:`rebar_env.actions.as_controls`).
         """
         buf = self._action_buf
-        as_controls(actions, self.possible_agents, out=buf[0], finite=False)
+        as_controls(actions, self.possible_agents, out=self._action_row, finite=False)
         if not self._all_finite(buf):  # compiled
-            raise nonfinite_error(buf[0], self.possible_agents)
+            raise nonfinite_error(self._action_row, self.possible_agents)
         return buf
 
     def step_array(self, controls: NDArray[np.float64]) -> StepReturn:
@@ -315,47 +328,33 @@ class RebarParallelEnv(ParallelEnv):
 
         For callers that validated the controls already (the runtime shield checks a learner's
         proposals and applies clipped proposals or backup actions). The contract: ``controls``
-        is a finite float64 ``(1, N, 2)`` array in agent order and the episode is running
+        is a C-contiguous float64 ``(1, N, 2)`` array in agent order and the episode is running
         (``agents`` is not empty); it is neither copied nor kept. Anything else is undefined:
         use :meth:`step`.
 
         :param controls: the controls; clipped to U before use, like :meth:`step`'s.
         :return: the same five dicts as :meth:`step`.
+        :raises ValueError: a NaN or infinite control (naming the agent).
         """
+        k = self.core._advance_row(controls)
+        if k < 0:
+            raise nonfinite_error(controls[0], self.possible_agents)
+        return self._outputs(k)
+
+    def _outputs(self, k: int) -> StepReturn:
+        """The five dicts of the step that wrote the core's row ``k``."""
         core = self.core
-        obs = core._advance_arrays(controls)
-        agents = self.agents
-        # N rows for N agents (zip's strict check alone would cost more than building the dict)
-        observations = dict(zip(agents, obs[0], strict=False))
-        rewards = dict(zip(agents, core.rewards.tolist()[0], strict=False))
-        done_t, done_tr = bool(core.terminated[0]), bool(core.truncated[0])
-        terminations = dict.fromkeys(agents, done_t)
-        truncations = dict.fromkeys(agents, done_tr)
-        infos = self._infos()
+        flags = core._flags_out.tolist()  # [terminated, truncated, goal (N), collided, ood]
+        out = self._build_dicts(
+            core._orows[k, 0], core._rew_out.tolist(), flags, core._v_state[k, 0].copy()
+        )
         if self.render_mode is not None:
-            self.renderer.record(self.core.state[0])
+            self.renderer.record(core.state[0])
             if self.render_mode == "human":
                 self.render()
-        if done_t or done_tr:
+        if flags[0] or flags[1]:
             self.agents = []
-        return observations, rewards, terminations, truncations, infos
-
-    def _infos(self) -> dict[str, dict[str, Any]]:
-        core = self.core
-        states = core.state[0].copy()
-        goal = core.goal_reached.tolist()[0]
-        col = core.collided.tolist()[0]
-        ood = core.out_of_domain.tolist()[0]
-        return {
-            a: {
-                "cost": 1.0 if col[i] else 0.0,
-                "state": states[i],
-                "goal_reached": goal[i],
-                "collided": col[i],
-                "out_of_domain": ood[i],
-            }
-            for i, a in enumerate(self.possible_agents)
-        }
+        return out
 
     def render(self) -> NDArray[np.uint8] | None:
         """A frame (``rgb_array``), a window update (``human``), or ``None`` with a warning."""

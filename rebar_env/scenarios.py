@@ -84,12 +84,15 @@ class Scenario:
         self, rng: np.random.Generator, batch: int | None = None
     ) -> NDArray[np.float64]:
         """Initial joint states ``(N, 4)`` or ``(batch, N, 4)``: jittered starts, zero velocity."""
-        shape = (self.n_agents, 2) if batch is None else (batch, self.n_agents, 2)
-        pos = self.start_positions + rng.uniform(-1.0, 1.0, size=shape) * self.start_jitter
-        static = list(self.static_agents)
-        if static:
-            pos[..., static, :] = self.start_positions[static]
-        x = np.concatenate([pos, np.zeros_like(pos)], axis=-1)
+        n = self.system.n_agents
+        shape = (n, 2) if batch is None else (batch, n, 2)
+        jitter = rng.uniform(-1.0, 1.0, size=shape)
+        jitter *= self.start_jitter
+        x = np.zeros((*shape[:-1], 4))
+        np.add(self.start_positions, jitter, out=x[..., :2])  # zero velocities
+        if self.static_agents:
+            static = list(self.static_agents)
+            x[..., static, :2] = self.start_positions[static]
         return self.system.clip_state(x)
 
 

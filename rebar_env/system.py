@@ -154,12 +154,13 @@ class MultiAgentSystem:
         if len(names) != n:
             raise ValueError(f"dynamics_names: expected {n} names, got {len(names)}")
         object.__setattr__(self, "dynamics_names", names)
-        # identical agents (the usual case): one matrix product per step instead of einsums
-        same = all(np.array_equal(m[0], m[k]) for m in (self.A, self.B, self.c) for k in range(n))
-        shared = (self.A[0].T.copy(), self.B[0].T.copy(), self.c[0].copy()) if same else None
-        object.__setattr__(self, "_shared_dynamics", shared)
+        # step's matrices: A^T (N, 4, 4), B^T (N, 2, 4) and c (N, 4), float64
+        transposed = (np.swapaxes(self.A, -1, -2).astype(np.float64),
+                      np.swapaxes(self.B, -1, -2).astype(np.float64),
+                      np.asarray(self.c, dtype=np.float64))  # fmt: skip
+        matrices = tuple(np.ascontiguousarray(m) for m in transposed)
+        object.__setattr__(self, "_step_matrices", matrices)
         object.__setattr__(self, "_pair_index", np.triu_indices(n, k=1))
-        object.__setattr__(self, "_has_c", bool(np.any(self.c != 0)))
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -247,9 +248,10 @@ class MultiAgentSystem:
     def step(self, x: NDArray, u: NDArray, *, clipped: bool = False) -> NDArray[np.float64]:
         """Exact next states ``A x + B clip(u, U) + c`` for arrays of shape ``(..., N, 4)``.
 
-        The one closed-loop dynamics step of the package: the environment's core and the runtime
-        shield's predictions call it (the shield's compiled accept test is checked against it).
-        Identical agents take one matrix product (``x @ A^T + u @ B^T + c``), others an einsum.
+        The one closed-loop dynamics step of the package: the runtime shield's predictions and
+        the verifier's checks call it, and the environment's compiled step computes the same
+        operations (``(A x + B u) + c``, each sum in input order, one rounding per product and
+        per addition), so both give the same bits (``tests/rebar_env/test_kernels.py``).
 
         :param x: states ``(..., N, 4)``.
         :param u: controls ``(..., N, 2)``.
@@ -257,18 +259,17 @@ class MultiAgentSystem:
         """
         if not clipped:
             u = self.clip_control(u)
-        shared = self._shared_dynamics  # type: ignore[attr-defined]
-        if shared is None:
-            return (
-                np.einsum("nij,...nj->...ni", self.A, x)
-                + np.einsum("nij,...nj->...ni", self.B, u)
-                + self.c
-            )
-        a_t, b_t, c = shared
-        nxt = x @ a_t
-        nxt += u @ b_t
-        if self._has_c:  # type: ignore[attr-defined]
-            nxt += c
+        # Each sum in input order, one product and one addition at a time (no BLAS, no fused
+        # multiply-add): the compiled step of the core (``rebar_env.kernels.advance``) computes
+        # the same operations, so both give the same bits on every machine.
+        a_t, b_t, c = self._step_matrices  # type: ignore[attr-defined]
+        nxt = x[..., 0:1] * a_t[:, 0]
+        for r in range(1, 4):
+            nxt += x[..., r : r + 1] * a_t[:, r]
+        bu = u[..., 0:1] * b_t[:, 0]
+        bu += u[..., 1:2] * b_t[:, 1]
+        nxt = nxt + bu  # not in place: x and u may broadcast to a larger shape
+        nxt += c
         return nxt
 
     def clip_control(self, u: NDArray) -> NDArray[np.float64]:

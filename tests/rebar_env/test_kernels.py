@@ -129,13 +129,8 @@ def test_boundaries_and_signed_zeros_equal_the_numpy_step():
         u = -u
 
 
-def test_clip_ties_and_all_finite():
-    u_low, u_high = np.array([[-1.0, 0.0], [-2.0, -0.0]]), np.array([[1.0, 0.0], [2.0, 0.0]])
+def test_all_finite():
     u = np.array([[[-0.0, -0.0], [0.0, 5.0]], [[3.0, -3.0], [-0.0, 0.0]]])
-    out = np.empty_like(u)
-    K.clip(u, u_low, u_high, out)
-    want = np.maximum(np.minimum(u, u_high), u_low)
-    assert_same_bits(out, want, "clip")
     assert K.all_finite(u)
     for bad in (np.nan, np.inf, -np.inf):
         v = u.copy()
@@ -155,7 +150,8 @@ def test_arrays_handed_out_stay_valid():
     core = BatchedCore(make_scenario("rvo-pair-si"), 1, rng=0)
     core.reset()
     kept = []
-    for t in range(200):  # more than one block of steps
+    assert core._pool_len < 1000
+    for t in range(3 * core._pool_len):  # three blocks of steps
         obs, rew, term, trunc, info = core.step(np.full((1, 2, 2), 0.3 * (-1) ** t))
         kept.append((obs.copy(), obs, rew.copy(), rew, info["state"].copy(), info["state"]))
         if core.done.any():
