@@ -328,14 +328,15 @@ class RebarParallelEnv(ParallelEnv):
 
         For callers that validated the controls already (the runtime shield checks a learner's
         proposals and applies clipped proposals or backup actions). The contract: ``controls``
-        is a C-contiguous float64 ``(1, N, 2)`` array in agent order and the episode is running
-        (``agents`` is not empty); it is neither copied nor kept. Anything else is undefined:
-        use :meth:`step`.
+        is a real ``(1, N, 2)`` array in agent order (copied only if it is not C-contiguous
+        float64) and the episode is running (``agents`` is not empty); it is not kept. Anything
+        else is undefined: use :meth:`step`.
 
         :param controls: the controls; clipped to U before use, like :meth:`step`'s.
         :return: the same five dicts as :meth:`step`.
         :raises ValueError: a NaN or infinite control (naming the agent).
         """
+        controls = np.ascontiguousarray(controls, dtype=np.float64)  # no copy if it is already
         k = self.core._advance_row(controls)
         if k < 0:
             raise nonfinite_error(controls[0], self.possible_agents)
