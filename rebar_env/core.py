@@ -125,10 +125,11 @@ class BatchedCore:
     After :meth:`reset` and every :meth:`step` the attributes listed in the module docstring
     (``state``, ``measured``, ``goal_reached``, ``pair_collided``, ``collided``,
     ``out_of_domain``, ``terminated``, ``truncated``, ``steps``, ``last_control``) hold the
-    current values. They are replaced (not mutated in place) on each step, so arrays a caller kept
-    from an earlier step stay valid; treat them as read-only (copy before modifying). A step's
-    arrays are slices of a block allocated every few steps (at most 64 KiB), not arrays of their
-    own.
+    current values (read-only properties). They are replaced (not mutated in place) on each step,
+    so arrays a caller kept from an earlier step stay valid; treat them as read-only (copy before
+    modifying). A step's arrays are views of one row of blocks of rows (about 256 KiB a block,
+    allocated when the last one is full), not arrays of their own: an array kept keeps its block
+    alive.
 
     The kernels are numba functions (:mod:`rebar_env.kernels`): the first core of a process
     imports numba and loads them (about 1 s; compiled once per machine, about 5 s, into
