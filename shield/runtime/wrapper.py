@@ -70,8 +70,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from rebar_env.actions import as_controls
+from rebar_env.actions import as_controls, nonfinite_error
 from rebar_env.system import POSITION, MultiAgentSystem
+from rebar_env.unrolled import control_gatherer
 from shield.certificate import PairSets, check_policies, load_policies, open_certificate
 from shield.errors import InputError
 from shield.network import ReLUNetwork
@@ -198,6 +199,7 @@ class ShieldWrapper(BaseParallelWrapper):
         pairs = self.checker.pairs
         self._agent_pair_tuples = [tuple(pairs[p] for p in mine) for mine in self._agent_pairs]
         self._agents = list(base.possible_agents)  # fixed for the env's lifetime
+        self._gather = control_gatherer(self._agents)  # the env's common path, written out
         self._zero_norms = [0.0] * system.n_agents
         self._no_switch_list = [False] * system.n_agents
         self._u_low, self._u_high = system.u_low, system.u_high
@@ -252,7 +254,11 @@ class ShieldWrapper(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         agents = self._agents
-        proposed = as_controls(actions, agents)  # the env's one check, naming the agent
+        proposed = np.empty((len(agents), 2))  # fresh: its rows go into the infos
+        if not self._gather(actions, proposed):  # not the common case: the env's one check
+            proposed = as_controls(actions, agents)  # (naming the agent)
+        elif not np.isfinite(proposed).all():
+            raise nonfinite_error(proposed, agents)
         applied, switched, event = proposed, self._no_switch, None
         # Wrapping the env itself, with the episode running, the applied array goes to the env
         # without a dict round trip (the proposals are checked above); else the env's ``step``.
