@@ -19,7 +19,12 @@ certified ones; the wrapper checks their hashes):
       relative positions (linear dynamics, the measurement-noise box of the current state, the
       known actions) misses the collision set and the pair's RBPOAs of steps ``1..horizon`` (a
       ``horizon``-step certificate: the backup then has ``horizon`` steps of certified safety from
-      the next state), and every agent's predicted next state stays in X. Otherwise the agents
+      the next state), and every agent's predicted next state stays in X. With ``horizon`` 1, at a
+      certified state, a pair whose predicted box meets the RBPOA (not the collision set) is
+      accepted too when an exact MILP over the predicted box of every agent's next state proves
+      that the backup cannot collide from any state of it at the step after
+      (:class:`~shield.runtime.reach.BackupReach`, ``exact_reach``): the same guarantee, asked of
+      the box instead of all of X. Otherwise the agents
       of each offending pair (and each agent that would leave X) switch to their backup actions,
       and the check is repeated, growing the switched set to a fixed point; a pair whose two
       agents both run the backup is accepted when it is certified now. **The next step is
@@ -78,6 +83,7 @@ from shield.network import ReLUNetwork
 from shield.runtime.emergency import EmergencySearch
 from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
+from shield.runtime.reach import BackupReach
 from shield.runtime.stack import NetworkStack
 
 __all__ = ["EVENTS", "INFO_FORMATS", "MODES", "ShieldWrapper"]
@@ -115,6 +121,11 @@ class ShieldWrapper(BaseParallelWrapper):
         and string events and lists of pairs) or ``"flat"`` (``shield_*`` keys in
         ``info[agent]``, numbers, bools and fixed-shape arrays, the same on every step; for
         libraries that stack infos, :mod:`shield.runtime.infos`).
+    :param exact_reach: with ``horizon`` 1, accept a proposal whose predicted box meets an RBPOA
+        when the backup's own reach from that box is proved collision-free (an exact MILP per
+        pair, :class:`~shield.runtime.reach.BackupReach`; tens to hundreds of milliseconds each,
+        only at certified states whose proposal the RBPOA test refuses). Off: the RBPOA test
+        alone.
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -131,6 +142,7 @@ class ShieldWrapper(BaseParallelWrapper):
         track_domain: bool = True,
         trust_start: bool = True,
         info_format: str = "nested",
+        exact_reach: bool = True,
     ) -> None:
         super().__init__(env)
 
@@ -189,6 +201,11 @@ class ShieldWrapper(BaseParallelWrapper):
         self._predict_hits = self._predict.box_tester(self._next_radius, steps=tau + 1)
         self._collision_hits = self._predict.box_tester(self._next_radius, steps=1)
         self._emergency = EmergencySearch(system)
+        # the backup's own one-step reach from the predicted box (an exact MILP per pair), where
+        # the box meets an RBPOA but not the collision set; one step: used with horizon 1 only
+        self._reach = (
+            BackupReach(system, self.backup) if exact_reach and self.horizon == 1 else None
+        )
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
         self._no_switch.flags.writeable = False
         self._agent_pairs = [
@@ -390,12 +407,30 @@ class ShieldWrapper(BaseParallelWrapper):
         order: the certificate is complete)."""
         return self._system.relative_positions(nxt)
 
-    def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
-        """Pairs whose predicted next relative-position box meets the collision set or RBPOA.
+    def _predicted_unsafe(self, nxt: NDArray, in_domain: bool = True) -> NDArray[np.bool_]:
+        """Pairs whose predicted next relative-position box meets the collision set, or meets an
+        RBPOA of steps ``1..horizon`` and is not proved clear by the backup's own reach from the
+        predicted box of every agent's next state (:class:`~shield.runtime.reach.BackupReach`,
+        ``horizon`` 1, the box in X).
 
         :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
+        :param in_domain: every agent's predicted next-state box lies in X.
         """
-        return self._predict_hits(self._pair_centers(nxt))
+        centers = self._pair_centers(nxt)
+        unsafe = self._predict_hits(centers)
+        if self._reach is None or not in_domain or not unsafe.any():
+            return unsafe
+        only_rbpoa = unsafe & ~self._collision_hits(centers)
+        if only_rbpoa.any():
+            # the predicted box, widened for the rounding of nxt, within X (the unwidened box is
+            # in X: the true next state is taken to be in X, as by ``track_domain``)
+            pad = self._next_state_radius + 1e-9 * (1.0 + np.abs(nxt))
+            sys_ = self._system
+            lo = np.maximum(nxt - pad, sys_.x_low)
+            hi = np.minimum(nxt + pad, sys_.x_high)
+            cleared = self._reach.clear(lo, hi, pairs=np.nonzero(only_rbpoa)[0])
+            unsafe = unsafe & ~cleared
+        return unsafe
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         """The applied actions, the switched agents and the event for the learner's ``proposed``.
@@ -418,8 +453,14 @@ class ShieldWrapper(BaseParallelWrapper):
         if self._proposal_clear(proposed, y, *self._clear_args, u, nxt):
             self._next_in_domain = True
             return u, self._no_switch, None
-        unsafe = self._predict_hits(self._pair_centers(nxt))
         in_domain = self._predicted_in_domain(y, u, nxt)
+        # where the state is certified, the alternative to a refused proposal is the backup: the
+        # backup's own reach from the proposal's predicted box may prove what the RBPOAs do not
+        # (elsewhere the proposal is applied anyway when it is predicted collision-free)
+        unsafe = self._predicted_unsafe(nxt, self._all_certified and in_domain.all())
+        if not unsafe.any() and in_domain.all():  # the backup's reach proved every pair
+            self._next_in_domain = True
+            return u, self._no_switch, None
         return self._switch(y, u, unsafe, in_domain)
 
     def _switch(
@@ -455,7 +496,7 @@ class ShieldWrapper(BaseParallelWrapper):
             switched = grown
             u = np.where(switched[:, None], backup, proposed)
             nxt = self._next_state(y, u, clipped=True)  # backup and proposals are in U
-            unsafe = self._predicted_unsafe(nxt)
+            unsafe = self._predict_hits(self._pair_centers(nxt))
             in_domain = self._predicted_in_domain(y, u, nxt)
 
     def _no_certified_option(

@@ -37,7 +37,7 @@ class ReferenceShield(ShieldWrapper):
         super().__init__(*args, **kwargs)
         self._direct = False
 
-    def _predicted_unsafe(self, nxt):
+    def _predicted_unsafe(self, nxt, in_domain=True):
         center = (nxt[self._pj, :2] - nxt[self._pi, :2])[None]
         return self._predict_hits(center)[0]  # the batched test
 
@@ -66,9 +66,12 @@ class ReferenceShield(ShieldWrapper):
         while True:
             nxt = self._next_state(y, u)
             unsafe = self._predicted_unsafe(nxt)
+            in_domain = self._predicted_in_domain(y, u, nxt)
+            if not switched.any() and in_domain.all() and unsafe.any() and self._all_certified:
+                # the proposal itself: the backup's reach may prove the pairs that meet an RBPOA
+                unsafe = ShieldWrapper._predicted_unsafe(self, nxt, True)
             both_backup = switched[self._pi] & switched[self._pj]
             offending = unsafe & ~(both_backup & certified_now)
-            in_domain = self._predicted_in_domain(y, u, nxt)
             leaving = ~in_domain & ~switched
             if not offending.any() and not leaving.any():
                 if not in_domain.all():  # certified but leaving X: the one decision
