@@ -1,9 +1,10 @@
 """The runtime shield judged by outcomes: learners with and without it, on the same seeded episodes.
 
 For every scenario (``rvo-pair-si``, ``rvo-pair-di``, ``circle-swap`` with 4 agents), backup
-(``good``: behavior cloning with the sizes docs/shielded-rl.md gives; ``poor``: the small sizes
-the docs used to give) and learner (``random``, ``greedy``, a short ``ppo`` run, the ``expert``),
-this runs the learner alone and under the shield (``shield`` mode) on the same seeded episodes
+(``good``: behavior cloning with the sizes docs/shielded-rl.md gives, plus DAgger rounds on
+``circle-swap``; ``poor``: the small sizes the docs used to give) and learner (``random``,
+``greedy``, a short ``ppo`` run, the ``expert``), this runs the learner alone and under the
+shield (``shield`` mode) on the same seeded episodes
 (:func:`training.episodes.run_episodes`) and prints: collision rate alone and shielded,
 collisions after a guarded step (must be 0), after a ``next_step_safe`` step (must be 0), the
 intervention rate, the certified fraction of steps, the goal rate and the return. The backup's
@@ -54,6 +55,9 @@ BACKUPS = {
     "poor": {"samples": 40_000, "rollout_episodes": 0, "hidden": None, "epochs": 6,
              "batch_size": 256},
 }  # fmt: skip
+DAGGER = {"circle-swap": {"iterations": 4, "episodes": 500}}
+"""DAgger rounds of the ``good`` backup where plain cloning is not enough (``circle-swap``: the
+plain pair collides in 13% of its own episodes, with 4 rounds of 500 episodes in 0%)."""
 LEARNERS = ("random", "greedy", "ppo", "expert")
 
 
@@ -65,7 +69,7 @@ def train_backup(scenario, kind: str, folder: Path, seed: int) -> Path:
     """Behavior-clone the scenario's expert with the ``kind`` sizes into ``folder`` (cached)."""
     if (folder / "summary.json").is_file():
         return folder
-    from training.bc import BCConfig, train_bc
+    from training.bc import BCConfig, dagger, train_bc
     from training.datasets import collect_rollouts, collect_uniform, get_expert
 
     size = BACKUPS[kind]
@@ -78,7 +82,11 @@ def train_backup(scenario, kind: str, folder: Path, seed: int) -> Path:
     config = BCConfig(hidden_sizes=size["hidden"], epochs=size["epochs"],
                       batch_size=size["batch_size"], patience=max(3, size["epochs"] // 4),
                       seed=seed, progress=False)  # fmt: skip
-    train_bc(scenario, data, config, folder)
+    rounds = DAGGER.get(scenario.name) if kind == "good" else None
+    if rounds:  # the learner's own states, relabelled by the expert (seeds as rebar train-bc's)
+        dagger(scenario, expert, data, config, seed=seed + 100, out_dir=folder, **rounds)
+    else:
+        train_bc(scenario, data, config, folder)
     return folder
 
 
