@@ -509,13 +509,16 @@ class ShieldWrapper(BaseParallelWrapper):
         """The decision when no certified option is left that keeps every agent in X (module
         docstring).
 
-        The candidates are the (clipped) proposal, the backup's actions, the max-margin joint
-        action of :class:`~shield.runtime.emergency.EmergencySearch` (first with every agent's
-        next-state box kept in X, then without) and, if given, the ``guarded`` action of the
-        switching (certified, but leaving X). A candidate is *safe* when its predicted next
-        relative-position boxes miss every collision set (the same conservative test as the
-        accept path); among the safe ones, those that also keep every agent in X come first,
-        then the guarded action, then the proposal, then the larger margin. With no safe
+        The candidates are the (clipped) proposal, the backup's actions, every mix of the two
+        (some agents on backup; up to 6 agents), every agent braking (:meth:`_brake`), the
+        max-margin joint action of :class:`~shield.runtime.emergency.EmergencySearch` (first
+        with every agent's next-state box kept in X, then without) and, if given, the
+        ``guarded`` action of the switching (certified, but leaving X). A candidate is *safe*
+        when its predicted next relative-position boxes miss every collision set (the same
+        conservative test as the accept path); among the safe ones, those that also keep every
+        agent in X come first, then the guarded action, then the proposal, then one whose next
+        state is certified for the backup (its predicted boxes miss the RBPOAs: a step back into
+        the certified region), then the larger margin. With no safe
         candidate, the one of largest margin is applied and the event is ``"no_safe_action"``;
         otherwise ``"next_step_safe"`` (``None`` when the guarded action is chosen).
 
@@ -527,15 +530,23 @@ class ShieldWrapper(BaseParallelWrapper):
         em = self._emergency
         backup = self._backup_actions() if backup is None else backup
 
-        def judge(u: NDArray) -> tuple[bool, bool, float]:
+        def judge(u: NDArray) -> tuple[bool, bool, bool, float]:
             nxt = self._next_state(y, u, clipped=True)
-            safe = not self._collision_hits(self._pair_centers(nxt)).any()
-            return safe, bool(self._predicted_in_domain(y, u, nxt).all()), float(
-                np.min(em.margins(y, u))
-            )
+            centers = self._pair_centers(nxt)
+            safe = not self._collision_hits(centers).any()
+            in_x = bool(self._predicted_in_domain(y, u, nxt).all())
+            # the next state certified for the backup (its box misses the RBPOAs too)
+            ahead = safe and in_x and not self._predict_hits(centers).any()
+            return safe, in_x, ahead, float(np.min(em.margins(y, u)))
 
-        # (action, is the guarded one, is the proposal)
-        cands = [(proposed, False, True), (backup, False, False)]
+        # (action, is the guarded one, is the proposal): the proposal, the backup, every mix of
+        # the two (up to 6 agents), everyone braking, and the searches' max-margin actions
+        cands = [(proposed, False, True), (backup, False, False), (self._brake(y), False, False)]
+        n = self._system.n_agents
+        if n <= 6:
+            for mask in range(1, 2**n - 1):
+                pick = np.array([(mask >> k) & 1 for k in range(n)], dtype=bool)
+                cands.append((np.where(pick[:, None], backup, proposed), False, False))
         if guarded is not None:
             cands.append((guarded, True, False))
         for stay in (True, False):
@@ -543,14 +554,27 @@ class ShieldWrapper(BaseParallelWrapper):
             if found is not None:
                 cands.append((found.u, False, False))
             scored = [(judge(u), is_guarded, is_prop, u) for u, is_guarded, is_prop in cands]
-            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2]))
-            (safe, in_x, _), chose_guarded, _, u = best
+            # safe first, then in X, the guarded action, the proposal, a certified next state,
+            # the margin
+            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2], c[0][3]))
+            (safe, in_x, _, _), chose_guarded, _, u = best
             if safe and in_x:
                 break
         if chose_guarded:  # certified: the backup keeps its guarantee, X is left
             self._next_in_domain = False
             return u, _differs(u, proposed), None
         return u, _differs(u, proposed), "next_step_safe" if safe else "no_safe_action"
+
+    def _brake(self, y: NDArray) -> NDArray[np.float64]:
+        """The joint action that brings every agent's next velocity closest to 0 (least squares
+        of ``A_v y + B_v u + c_v = 0``), clipped to U; 0 for single integrators."""
+        sys_ = self._system
+        vel = slice(2, 4)
+        u = np.empty((sys_.n_agents, 2))
+        for k in range(sys_.n_agents):
+            rhs = -(sys_.A[k, vel] @ y[k] + sys_.c[k, vel])
+            u[k] = np.linalg.lstsq(sys_.B[k, vel], rhs, rcond=None)[0]
+        return sys_.clip_control(u)
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
