@@ -114,3 +114,69 @@ def test_a_clear_pair_never_collides_from_its_box():
         nxt = system.step(s, u)  # clips u to U
         assert not system.in_collision(nxt).any(), trial
     assert min(seen.values()) >= 3, seen
+
+
+def _right_half_backup() -> list[ReLUNetwork]:
+    """Agent 0 stands still; agent 1 moves left by ``min(1, y_1x - 5)`` when it is measured right
+    of ``x = 5``, and stands still left of it. Over all of X its RBPOA holds every gap up to 2 in x
+    (from the right half); from a box left of ``x = 4``, the backup stands still."""
+    dim = 8
+    still = ReLUNetwork((np.zeros((2, dim)), np.zeros((2, 2))), (np.zeros(2), np.zeros(2)))
+    w0 = np.zeros((1, dim))
+    w0[0, 4] = 1.0
+    return [still, ReLUNetwork((w0, np.array([[-1.0], [0.0]])), (np.array([-5.0]), np.zeros(2)))]
+
+
+@pytest.fixture(scope="module")
+def right_half(tmp_path_factory):
+    from rebar_env.geometry import unit_directions
+    from shield.certificate import build_certificate, write_certificate
+    from shield.network import save_network
+    from shield.verify.rebar import verify_pair
+
+    folder = tmp_path_factory.mktemp("right-half")
+    system = rebar_env.make_scenario("rvo-pair-si").system
+    nets = _right_half_backup()
+    paths = [save_network(n, folder / f"agent_{a}.npz") for a, n in enumerate(nets)]
+    D = unit_directions(16)
+    res = verify_pair(system, nets, 0, 1, D, steps=1)
+    return write_certificate(folder / "cert.json", build_certificate(system, nets, paths, D, [res]))
+
+
+def test_the_shield_accepts_what_the_backups_reach_proves_and_it_holds(right_half):
+    """Agent 0 at (1, 5), agent 1 at (4.2, 5), the learner moving agent 1 left by 1. On the
+    seeds whose measurement is certified and whose predicted gap box misses the collision set
+    but meets the RBPOA, the RBPOA test alone hands agent 1 to the backup; the backup's reach
+    from the predicted box (agent 1 measured left of 5: it stands still) is clear, so the shield
+    with ``exact_reach`` applies the proposal as a guarded step. Then the backup, run from the
+    true next state, does not collide (the guarantee of the guarded step: the next state is
+    certified for the backup)."""
+    from shield.runtime.wrapper import ShieldWrapper
+
+    start = np.array([[1.0, 5.0, 0.0, 0.0], [4.2, 5.0, 0.0, 0.0]])
+    left = {"agent_0": np.zeros(2), "agent_1": np.array([-1.0, 0.0])}
+    tried = 0
+    for seed in range(40):
+        plain = ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), right_half, mode="shield",
+                              exact_reach=False)  # fmt: skip
+        plain.reset(seed=seed, options={"initial_state": start})
+        y = plain.unwrapped.measurement[0]
+        centers = plain._pair_centers(plain._next_state(y, np.array([[0.0, 0.0], [-1.0, 0.0]])))
+        if not plain.certified_pairs.all() or plain._collision_hits(centers).any():
+            continue
+        if not plain._predict_hits(centers).any():
+            continue  # the RBPOA test accepts it anyway
+        tried += 1
+        _, _, _, _, infos = plain.step(left)
+        assert infos["agent_1"]["shield"]["shield_intervened"]
+
+        env = ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), right_half, mode="shield")
+        env.reset(seed=seed, options={"initial_state": start})
+        _, _, _, _, infos = env.step(left)
+        sh = infos["agent_1"]["shield"]
+        assert sh["event"] is None and not sh["shield_intervened"], sh
+        # the backup from the true next state: no collision at the step after
+        backup = env._backup_actions()
+        env.step({"agent_0": backup[0], "agent_1": backup[1]})
+        assert not env.unwrapped.pair_collisions.any()
+    assert tried >= 3, tried
