@@ -67,6 +67,7 @@ infos into tensors (:mod:`shield.runtime.infos`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -80,7 +81,7 @@ from rebar_env.system import POSITION, MultiAgentSystem
 from shield.certificate import PairSets, check_policies, load_policies, open_certificate
 from shield.errors import InputError
 from shield.network import ReLUNetwork
-from shield.runtime.emergency import EmergencySearch
+from shield.runtime.emergency import SAFE_MARGIN, EmergencySearch
 from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
 from shield.runtime.reach import BackupReach
@@ -89,6 +90,12 @@ from shield.runtime.stack import NetworkStack
 __all__ = ["EVENTS", "INFO_FORMATS", "MODES", "ShieldWrapper"]
 
 MODES = ("flag", "shield")
+LOOK_AHEAD = 3
+"""Steps of the look ahead of the decision without a certified option (:meth:`ShieldWrapper.
+_escapes`; ``circle-swap`` N = 4 with a good backup, the greedy learner's collisions: 83% without
+it, 55% / 46% / 44% with 1 / 2 / 3 steps)."""
+ESCAPE_CANDIDATES = 6
+"""The best safe candidates tried by the look ahead, in order."""
 EVENTS = ("next_step_safe", "no_safe_action", "outside_domain")
 """The values of ``info[agent]["shield"]["event"]`` other than ``None`` (module docstring)."""
 RBPOA_COLOR = (255, 150, 0, 70)
@@ -201,6 +208,13 @@ class ShieldWrapper(BaseParallelWrapper):
         self._predict_hits = self._predict.box_tester(self._next_radius, steps=tau + 1)
         self._collision_hits = self._predict.box_tester(self._next_radius, steps=1)
         self._emergency = EmergencySearch(system)
+        # the same search k steps further (the look ahead): from a predicted state whose box is
+        # the noise box pushed k steps through the dynamics (the radius |A|^k eps)
+        self._emergency_ahead = []
+        radius = system.eps
+        for _ in range(LOOK_AHEAD):
+            radius = np.einsum("nij,nj->ni", np.abs(system.A), radius)
+            self._emergency_ahead.append(EmergencySearch(dataclasses.replace(system, eps=radius)))
         # the backup's own one-step reach from the predicted box (an exact MILP per pair), where
         # the box meets an RBPOA but not the collision set; one step: used with horizon 1 only
         self._reach = (
@@ -518,7 +532,9 @@ class ShieldWrapper(BaseParallelWrapper):
         conservative test as the accept path); among the safe ones, those that also keep every
         agent in X come first, then the guarded action, then the proposal, then one whose next
         state is certified for the backup (its predicted boxes miss the RBPOAs: a step back into
-        the certified region), then the larger margin. With no safe
+        the certified region), then the larger margin; and of the best six safe candidates in X
+        in that order, the first that does not lead into a trap within :data:`LOOK_AHEAD` steps
+        (:meth:`_escapes`) is preferred, if there is one. With no safe
         candidate, the one of largest margin is applied and the event is ``"no_safe_action"``;
         otherwise ``"next_step_safe"`` (``None`` when the guarded action is chosen).
 
@@ -556,7 +572,18 @@ class ShieldWrapper(BaseParallelWrapper):
             scored = [(judge(u), is_guarded, is_prop, u) for u, is_guarded, is_prop in cands]
             # safe first, then in X, the guarded action, the proposal, a certified next state,
             # the margin
-            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2], c[0][3]))
+            order = sorted(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2], c[0][3]),
+                           reverse=True)  # fmt: skip
+            best = order[0]
+            # then a look further ahead (a preference: nothing is claimed for it): the first of
+            # the best safe candidates in X that does not lead into a trap (:meth:`_escapes`)
+            for c in order[:ESCAPE_CANDIDATES]:
+                (safe_c, in_x_c, _, _), _, _, u_c = c
+                if not (safe_c and in_x_c):
+                    break
+                if self._escapes(y, u_c):
+                    best = c
+                    break
             (safe, in_x, _, _), chose_guarded, _, u = best
             if safe and in_x:
                 break
@@ -564,6 +591,21 @@ class ShieldWrapper(BaseParallelWrapper):
             self._next_in_domain = False
             return u, _differs(u, proposed), None
         return u, _differs(u, proposed), "next_step_safe" if safe else "no_safe_action"
+
+    def _escapes(self, y: NDArray, u: NDArray, depth: int = 0) -> bool:
+        """Whether ``u`` does not lead into a trap within :data:`LOOK_AHEAD` steps: from its
+        predicted next state, the max-margin search finds a joint action whose predicted boxes
+        (the noise box pushed ``depth + 1`` steps) miss every collision set (checked on its
+        margins), and from that action's predicted state again, and so on. A heuristic over the
+        predicted states, not a guarantee (later decisions are made on later measurements)."""
+        if depth >= len(self._emergency_ahead):
+            return True
+        ahead = self._emergency_ahead[depth]
+        nxt = self._next_state(y, u, clipped=True)
+        found = ahead.best(nxt)
+        if found is None or float(np.min(ahead.margins(nxt, found.u))) <= SAFE_MARGIN:
+            return False
+        return self._escapes(nxt, found.u, depth + 1)
 
     def _brake(self, y: NDArray) -> NDArray[np.float64]:
         """The joint action that brings every agent's next velocity closest to 0 (least squares
