@@ -130,9 +130,9 @@ class ShieldWrapper(BaseParallelWrapper):
         libraries that stack infos, :mod:`shield.runtime.infos`).
     :param exact_reach: with ``horizon`` 1, accept a proposal whose predicted box meets an RBPOA
         when the backup's own reach from that box is proved collision-free (an exact MILP per
-        pair, :class:`~shield.runtime.reach.BackupReach`; tens to hundreds of milliseconds each,
-        only at certified states whose proposal the RBPOA test refuses). Off: the RBPOA test
-        alone.
+        pair, :class:`~shield.runtime.reach.BackupReach`; 0.1 to 1 s each on a loaded 2-core
+        machine, only at certified states whose proposal the RBPOA test refuses). Off: the
+        RBPOA test alone.
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
