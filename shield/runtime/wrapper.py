@@ -19,7 +19,12 @@ certified ones; the wrapper checks their hashes):
       relative positions (linear dynamics, the measurement-noise box of the current state, the
       known actions) misses the collision set and the pair's RBPOAs of steps ``1..horizon`` (a
       ``horizon``-step certificate: the backup then has ``horizon`` steps of certified safety from
-      the next state), and every agent's predicted next state stays in X. Otherwise the agents
+      the next state), and every agent's predicted next state stays in X. With ``horizon`` 1, at a
+      certified state, a pair whose predicted box meets the RBPOA (not the collision set) is
+      accepted too when an exact MILP over the predicted box of every agent's next state proves
+      that the backup cannot collide from any state of it at the step after
+      (:class:`~shield.runtime.reach.BackupReach`, ``exact_reach``): the same guarantee, asked of
+      the box instead of all of X. Otherwise the agents
       of each offending pair (and each agent that would leave X) switch to their backup actions,
       and the check is repeated, growing the switched set to a fixed point; a pair whose two
       agents both run the backup is accepted when it is certified now. **The next step is
@@ -62,6 +67,7 @@ infos into tensors (:mod:`shield.runtime.infos`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -76,14 +82,21 @@ from rebar_env.unrolled import control_gatherer
 from shield.certificate import PairSets, check_policies, load_policies, open_certificate
 from shield.errors import InputError
 from shield.network import ReLUNetwork
-from shield.runtime.emergency import EmergencySearch
+from shield.runtime.emergency import SAFE_MARGIN, EmergencySearch
 from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
+from shield.runtime.reach import BackupReach
 from shield.runtime.stack import NetworkStack
 
 __all__ = ["EVENTS", "INFO_FORMATS", "MODES", "ShieldWrapper"]
 
 MODES = ("flag", "shield")
+LOOK_AHEAD = 3
+"""Steps of the look ahead of the decision without a certified option (:meth:`ShieldWrapper.
+_escapes`; ``circle-swap`` N = 4 with a good backup, the greedy learner's collisions: 83% without
+it, 55% / 46% / 44% with 1 / 2 / 3 steps)."""
+ESCAPE_CANDIDATES = 6
+"""The best safe candidates tried by the look ahead, in order."""
 EVENTS = ("next_step_safe", "no_safe_action", "outside_domain")
 """The values of ``info[agent]["shield"]["event"]`` other than ``None`` (module docstring)."""
 RBPOA_COLOR = (255, 150, 0, 70)
@@ -116,6 +129,11 @@ class ShieldWrapper(BaseParallelWrapper):
         and string events and lists of pairs) or ``"flat"`` (``shield_*`` keys in
         ``info[agent]``, numbers, bools and fixed-shape arrays, the same on every step; for
         libraries that stack infos, :mod:`shield.runtime.infos`).
+    :param exact_reach: with ``horizon`` 1, accept a proposal whose predicted box meets an RBPOA
+        when the backup's own reach from that box is proved collision-free (an exact MILP per
+        pair, :class:`~shield.runtime.reach.BackupReach`; 0.1 to 1 s each on a loaded 2-core
+        machine, only at certified states whose proposal the RBPOA test refuses). Off: the
+        RBPOA test alone.
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -132,6 +150,7 @@ class ShieldWrapper(BaseParallelWrapper):
         track_domain: bool = True,
         trust_start: bool = True,
         info_format: str = "nested",
+        exact_reach: bool = True,
     ) -> None:
         super().__init__(env)
 
@@ -190,6 +209,18 @@ class ShieldWrapper(BaseParallelWrapper):
         self._predict_hits = self._predict.box_tester(self._next_radius, steps=tau + 1)
         self._collision_hits = self._predict.box_tester(self._next_radius, steps=1)
         self._emergency = EmergencySearch(system)
+        # the same search k steps further (the look ahead): from a predicted state whose box is
+        # the noise box pushed k steps through the dynamics (the radius |A|^k eps)
+        self._emergency_ahead = []
+        radius = system.eps
+        for _ in range(LOOK_AHEAD):
+            radius = np.einsum("nij,nj->ni", np.abs(system.A), radius)
+            self._emergency_ahead.append(EmergencySearch(dataclasses.replace(system, eps=radius)))
+        # the backup's own one-step reach from the predicted box (an exact MILP per pair), where
+        # the box meets an RBPOA but not the collision set; one step: used with horizon 1 only
+        self._reach = (
+            BackupReach(system, self.backup) if exact_reach and self.horizon == 1 else None
+        )
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
         self._no_switch.flags.writeable = False
         self._agent_pairs = [
@@ -396,12 +427,30 @@ class ShieldWrapper(BaseParallelWrapper):
         order: the certificate is complete)."""
         return self._system.relative_positions(nxt)
 
-    def _predicted_unsafe(self, nxt: NDArray) -> NDArray[np.bool_]:
-        """Pairs whose predicted next relative-position box meets the collision set or RBPOA.
+    def _predicted_unsafe(self, nxt: NDArray, in_domain: bool = True) -> NDArray[np.bool_]:
+        """Pairs whose predicted next relative-position box meets the collision set, or meets an
+        RBPOA of steps ``1..horizon`` and is not proved clear by the backup's own reach from the
+        predicted box of every agent's next state (:class:`~shield.runtime.reach.BackupReach`,
+        ``horizon`` 1, the box in X).
 
         :param nxt: the next state of the measured state, ``(N, 4)``; the radius covers the noise.
+        :param in_domain: every agent's predicted next-state box lies in X.
         """
-        return self._predict_hits(self._pair_centers(nxt))
+        centers = self._pair_centers(nxt)
+        unsafe = self._predict_hits(centers)
+        if self._reach is None or not in_domain or not unsafe.any():
+            return unsafe
+        only_rbpoa = unsafe & ~self._collision_hits(centers)
+        if only_rbpoa.any():
+            # the predicted box, widened for the rounding of nxt, within X (the unwidened box is
+            # in X: the true next state is taken to be in X, as by ``track_domain``)
+            pad = self._next_state_radius + 1e-9 * (1.0 + np.abs(nxt))
+            sys_ = self._system
+            lo = np.maximum(nxt - pad, sys_.x_low)
+            hi = np.minimum(nxt + pad, sys_.x_high)
+            cleared = self._reach.clear(lo, hi, pairs=np.nonzero(only_rbpoa)[0])
+            unsafe = unsafe & ~cleared
+        return unsafe
 
     def _shield(self, proposed: NDArray) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         """The applied actions, the switched agents and the event for the learner's ``proposed``.
@@ -424,8 +473,14 @@ class ShieldWrapper(BaseParallelWrapper):
         if self._proposal_clear(proposed, y, *self._clear_args, u, nxt):
             self._next_in_domain = True
             return u, self._no_switch, None
-        unsafe = self._predict_hits(self._pair_centers(nxt))
         in_domain = self._predicted_in_domain(y, u, nxt)
+        # where the state is certified, the alternative to a refused proposal is the backup: the
+        # backup's own reach from the proposal's predicted box may prove what the RBPOAs do not
+        # (elsewhere the proposal is applied anyway when it is predicted collision-free)
+        unsafe = self._predicted_unsafe(nxt, self._all_certified and in_domain.all())
+        if not unsafe.any() and in_domain.all():  # the backup's reach proved every pair
+            self._next_in_domain = True
+            return u, self._no_switch, None
         return self._switch(y, u, unsafe, in_domain)
 
     def _switch(
@@ -461,7 +516,7 @@ class ShieldWrapper(BaseParallelWrapper):
             switched = grown
             u = np.where(switched[:, None], backup, proposed)
             nxt = self._next_state(y, u, clipped=True)  # backup and proposals are in U
-            unsafe = self._predicted_unsafe(nxt)
+            unsafe = self._predict_hits(self._pair_centers(nxt))
             in_domain = self._predicted_in_domain(y, u, nxt)
 
     def _no_certified_option(
@@ -474,13 +529,18 @@ class ShieldWrapper(BaseParallelWrapper):
         """The decision when no certified option is left that keeps every agent in X (module
         docstring).
 
-        The candidates are the (clipped) proposal, the backup's actions, the max-margin joint
-        action of :class:`~shield.runtime.emergency.EmergencySearch` (first with every agent's
-        next-state box kept in X, then without) and, if given, the ``guarded`` action of the
-        switching (certified, but leaving X). A candidate is *safe* when its predicted next
-        relative-position boxes miss every collision set (the same conservative test as the
-        accept path); among the safe ones, those that also keep every agent in X come first,
-        then the guarded action, then the proposal, then the larger margin. With no safe
+        The candidates are the (clipped) proposal, the backup's actions, every mix of the two
+        (some agents on backup; up to 6 agents), every agent braking (:meth:`_brake`), the
+        max-margin joint action of :class:`~shield.runtime.emergency.EmergencySearch` (first
+        with every agent's next-state box kept in X, then without) and, if given, the
+        ``guarded`` action of the switching (certified, but leaving X). A candidate is *safe*
+        when its predicted next relative-position boxes miss every collision set (the same
+        conservative test as the accept path); among the safe ones, those that also keep every
+        agent in X come first, then the guarded action, then the proposal, then one whose next
+        state is certified for the backup (its predicted boxes miss the RBPOAs: a step back into
+        the certified region), then the larger margin; and of the best six safe candidates in X
+        in that order, the first that does not lead into a trap within :data:`LOOK_AHEAD` steps
+        (:meth:`_escapes`) is preferred, if there is one. With no safe
         candidate, the one of largest margin is applied and the event is ``"no_safe_action"``;
         otherwise ``"next_step_safe"`` (``None`` when the guarded action is chosen).
 
@@ -492,15 +552,23 @@ class ShieldWrapper(BaseParallelWrapper):
         em = self._emergency
         backup = self._backup_actions() if backup is None else backup
 
-        def judge(u: NDArray) -> tuple[bool, bool, float]:
+        def judge(u: NDArray) -> tuple[bool, bool, bool, float]:
             nxt = self._next_state(y, u, clipped=True)
-            safe = not self._collision_hits(self._pair_centers(nxt)).any()
-            return safe, bool(self._predicted_in_domain(y, u, nxt).all()), float(
-                np.min(em.margins(y, u))
-            )
+            centers = self._pair_centers(nxt)
+            safe = not self._collision_hits(centers).any()
+            in_x = bool(self._predicted_in_domain(y, u, nxt).all())
+            # the next state certified for the backup (its box misses the RBPOAs too)
+            ahead = safe and in_x and not self._predict_hits(centers).any()
+            return safe, in_x, ahead, float(np.min(em.margins(y, u)))
 
-        # (action, is the guarded one, is the proposal)
-        cands = [(proposed, False, True), (backup, False, False)]
+        # (action, is the guarded one, is the proposal): the proposal, the backup, every mix of
+        # the two (up to 6 agents), everyone braking, and the searches' max-margin actions
+        cands = [(proposed, False, True), (backup, False, False), (self._brake(y), False, False)]
+        n = self._system.n_agents
+        if n <= 6:
+            for mask in range(1, 2**n - 1):
+                pick = np.array([(mask >> k) & 1 for k in range(n)], dtype=bool)
+                cands.append((np.where(pick[:, None], backup, proposed), False, False))
         if guarded is not None:
             cands.append((guarded, True, False))
         for stay in (True, False):
@@ -508,14 +576,53 @@ class ShieldWrapper(BaseParallelWrapper):
             if found is not None:
                 cands.append((found.u, False, False))
             scored = [(judge(u), is_guarded, is_prop, u) for u, is_guarded, is_prop in cands]
-            best = max(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2]))
-            (safe, in_x, _), chose_guarded, _, u = best
+            # safe first, then in X, the guarded action, the proposal, a certified next state,
+            # the margin
+            order = sorted(scored, key=lambda c: (c[0][0], c[0][1], c[1], c[2], c[0][2], c[0][3]),
+                           reverse=True)  # fmt: skip
+            best = order[0]
+            # then a look further ahead (a preference: nothing is claimed for it): the first of
+            # the best safe candidates in X that does not lead into a trap (:meth:`_escapes`)
+            for c in order[:ESCAPE_CANDIDATES]:
+                (safe_c, in_x_c, _, _), _, _, u_c = c
+                if not (safe_c and in_x_c):
+                    break
+                if self._escapes(y, u_c):
+                    best = c
+                    break
+            (safe, in_x, _, _), chose_guarded, _, u = best
             if safe and in_x:
                 break
         if chose_guarded:  # certified: the backup keeps its guarantee, X is left
             self._next_in_domain = False
             return u, _differs(u, proposed), None
         return u, _differs(u, proposed), "next_step_safe" if safe else "no_safe_action"
+
+    def _escapes(self, y: NDArray, u: NDArray, depth: int = 0) -> bool:
+        """Whether ``u`` does not lead into a trap within :data:`LOOK_AHEAD` steps: from its
+        predicted next state, the max-margin search finds a joint action whose predicted boxes
+        (the noise box pushed ``depth + 1`` steps) miss every collision set (checked on its
+        margins), and from that action's predicted state again, and so on. A heuristic over the
+        predicted states, not a guarantee (later decisions are made on later measurements)."""
+        if depth >= len(self._emergency_ahead):
+            return True
+        ahead = self._emergency_ahead[depth]
+        nxt = self._next_state(y, u, clipped=True)
+        found = ahead.best(nxt)
+        if found is None or float(np.min(ahead.margins(nxt, found.u))) <= SAFE_MARGIN:
+            return False
+        return self._escapes(nxt, found.u, depth + 1)
+
+    def _brake(self, y: NDArray) -> NDArray[np.float64]:
+        """The joint action that brings every agent's next velocity closest to 0 (least squares
+        of ``A_v y + B_v u + c_v = 0``), clipped to U; 0 for single integrators."""
+        sys_ = self._system
+        vel = slice(2, 4)
+        u = np.empty((sys_.n_agents, 2))
+        for k in range(sys_.n_agents):
+            rhs = -(sys_.A[k, vel] @ y[k] + sys_.c[k, vel])
+            u[k] = np.linalg.lstsq(sys_.B[k, vel], rhs, rcond=None)[0]
+        return sys_.clip_control(u)
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""
