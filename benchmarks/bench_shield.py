@@ -169,7 +169,8 @@ def run(args) -> dict[str, Any]:
                         continue
                     m = run_episodes(scenario, policy, args.episodes, args.seed,
                                      certificate=cert, mode="shield", backup=backup,
-                                     horizon=tau, **kw)  # fmt: skip
+                                     horizon=tau, exact_reach=args.exact_reach,
+                                     **kw)  # fmt: skip
                     entry["shielded"][f"{ln}@{tau}"] = _row(m)
             out["backups"][kind] = entry
         results["scenarios"][name] = out
@@ -253,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--horizons", default="1", help="comma list of tau (shield horizon)")
+    p.add_argument("--exact-reach", action="store_true",
+                   help="the shield's exact reach test too (ShieldWrapper(exact_reach=True))")
     p.add_argument("--steps", type=int, default=3, help="steps of the backups' certificates")
     p.add_argument("--time-limit", type=float, default=10.0, help="seconds per MILP")
     p.add_argument("--ppo-steps", type=int, default=20_000)

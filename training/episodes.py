@@ -86,6 +86,7 @@ def make_shielded_env(
     backup: Sequence[ReLUNetwork] | None = None,
     horizon: int | None = None,
     intervention_penalty: float = 0.0,
+    exact_reach: bool = False,
     **env_kwargs: Any,
 ) -> ShieldWrapper:
     """``ShieldWrapper(parallel_env(scenario, **env_kwargs), certificate, mode, ...)``.
@@ -97,6 +98,9 @@ def make_shielded_env(
         :func:`shield.certificate.load_policies`).
     :param horizon: steps ahead to certify (default 1; at most the certificate's steps).
     :param intervention_penalty: subtracted from an overridden agent's reward.
+    :param exact_reach: also accept proposals the backup's exact reach proves safe
+        (:class:`shield.runtime.wrapper.ShieldWrapper`'s option: fewer interventions, much slower
+        steps where it runs).
     :param env_kwargs: more :func:`rebar_env.parallel_env` options.
     :raises ValueError: bad mode, or a certificate of another system.
     """
@@ -105,7 +109,7 @@ def make_shielded_env(
     cert = open_certificate(certificate, scenario.system, f"scenario {scenario.name!r}")
     return ShieldWrapper(
         parallel_env(scenario, **env_kwargs), cert, mode, backup=backup, horizon=horizon,
-        intervention_penalty=intervention_penalty,
+        intervention_penalty=intervention_penalty, exact_reach=exact_reach,
     )  # fmt: skip
 
 
@@ -190,6 +194,7 @@ def run_episodes(
     mode: str = "flag",
     backup: Sequence[ReLUNetwork] | None = None,
     horizon: int | None = None,
+    exact_reach: bool = False,
     expert: Policy | None = None,
     progress: bool = True,
     desc: str | None = None,
@@ -209,6 +214,8 @@ def run_episodes(
     :param mode: with a certificate, ``"flag"`` (actions pass through) or ``"shield"``.
     :param backup: the certified policies (default: the certificate's files).
     :param horizon: steps ahead the shield certifies (default 1).
+    :param exact_reach: with a certificate, the shield's exact reach test too
+        (:func:`make_shielded_env`).
     :param expert: if given, the imitation error of the policy's actions against it.
     :param progress: show a tqdm bar (on stderr).
     :param desc: the bar's label.
@@ -228,7 +235,7 @@ def run_episodes(
         env = parallel_env(scenario, **env_kwargs)
     else:
         env = make_shielded_env(scenario, certificate, mode, backup=backup, horizon=horizon,
-                                **env_kwargs)  # fmt: skip
+                                exact_reach=exact_reach, **env_kwargs)  # fmt: skip
     base = env.unwrapped
     agents = list(base.possible_agents)
     shielded = certificate is not None

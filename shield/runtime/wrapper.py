@@ -19,10 +19,11 @@ certified ones; the wrapper checks their hashes):
       relative positions (linear dynamics, the measurement-noise box of the current state, the
       known actions) misses the collision set and the pair's RBPOAs of steps ``1..horizon`` (a
       ``horizon``-step certificate: the backup then has ``horizon`` steps of certified safety from
-      the next state), and every agent's predicted next state stays in X. With ``horizon`` 1, at a
-      certified state, a pair whose predicted box meets the RBPOA (not the collision set) is
-      accepted too when an exact MILP over the predicted box of every agent's next state proves
-      that the backup cannot collide from any state of it at the step after
+      the next state), and every agent's predicted next state stays in X. With ``exact_reach``
+      and ``horizon`` 1, at a certified state, a pair whose predicted box meets the RBPOA (not
+      the collision set) is accepted too when an exact MILP over the predicted box of every
+      agent's next state proves that the backup cannot collide from any state of it at the step
+      after
       (:class:`~shield.runtime.reach.BackupReach`, ``exact_reach``): the same guarantee, asked of
       the box instead of all of X. Otherwise the agents
       of each offending pair (and each agent that would leave X) switch to their backup actions,
@@ -132,8 +133,9 @@ class ShieldWrapper(BaseParallelWrapper):
     :param exact_reach: with ``horizon`` 1, accept a proposal whose predicted box meets an RBPOA
         when the backup's own reach from that box is proved collision-free (an exact MILP per
         pair, :class:`~shield.runtime.reach.BackupReach`; 0.1 to 1 s each on a loaded 2-core
-        machine, only at certified states whose proposal the RBPOA test refuses). Off: the
-        RBPOA test alone.
+        machine, only at certified states whose proposal the RBPOA test refuses: a random or
+        greedy learner on ``rvo-pair-si`` runs 15-26x fewer steps per second with it). Off (the
+        default): the RBPOA test alone, decided in microseconds.
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -150,7 +152,7 @@ class ShieldWrapper(BaseParallelWrapper):
         track_domain: bool = True,
         trust_start: bool = True,
         info_format: str = "nested",
-        exact_reach: bool = True,
+        exact_reach: bool = False,
     ) -> None:
         super().__init__(env)
 

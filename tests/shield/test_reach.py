@@ -170,7 +170,8 @@ def test_the_shield_accepts_what_the_backups_reach_proves_and_it_holds(right_hal
         _, _, _, _, infos = plain.step(left)
         assert infos["agent_1"]["shield"]["shield_intervened"]
 
-        env = ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), right_half, mode="shield")
+        env = ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), right_half, mode="shield",
+                            exact_reach=True)  # fmt: skip
         env.reset(seed=seed, options={"initial_state": start})
         _, _, _, _, infos = env.step(left)
         sh = infos["agent_1"]["shield"]

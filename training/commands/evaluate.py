@@ -39,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per run (default 100)")
     parser.add_argument("--horizon", type=int, default=None, help="steps ahead, tau (default 1)")
+    parser.add_argument(
+        "--exact-reach",
+        action="store_true",
+        help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
+        "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
+        "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
+    )
     parser.add_argument("--out", required=True, help="write both runs' metrics as JSON here")
     parser.add_argument("--plot", default=None, help="write a side-by-side bar plot (PNG) here")
 
@@ -53,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = scenario_of(args)
     policy, description = resolve_policy(args.policy, scenario, seed=args.seed)
     result = compare_shielded(scenario, policy, args.shield, args.episodes, args.seed,
-                              horizon=args.horizon, progress=args.progress)  # fmt: skip
+                              horizon=args.horizon, exact_reach=args.exact_reach,
+                              progress=args.progress)  # fmt: skip
     result["policy"] = description
     if args.plot:
         result["plot"] = str(plot_comparison(result, args.plot))

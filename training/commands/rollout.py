@@ -51,6 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--horizon", type=int, default=None, help="with --shield: steps ahead, tau (default 1)"
     )
+    parser.add_argument(
+        "--exact-reach",
+        action="store_true",
+        help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
+        "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
+        "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     policy, description = resolve_policy(args.policies, scenario, seed=args.seed)
     expert = get_expert(args.expert, scenario)
     shield = {} if not args.shield else dict(certificate=args.shield, mode=args.mode,
-                                             horizon=args.horizon)  # fmt: skip
+                                             horizon=args.horizon,
+                                             exact_reach=args.exact_reach)  # fmt: skip
     metrics = run_episodes(scenario, policy, args.episodes, args.seed, expert=expert,
                            progress=args.progress, gif=args.gif, **shield)  # fmt: skip
     metrics["policies"] = description
