@@ -59,7 +59,7 @@ from training.policies import (
     save_policy,
 )
 from training.seeding import seed_everything
-from training.stability import verifier_binaries
+from training.stability import Stabilised, stabilise_neurons, verifier_binaries
 
 __all__ = [
     "AgentFit",
@@ -82,6 +82,7 @@ VERIFIABLE_FIELDS = (
     "l1_weight",
     "prune_fraction",
     "finetune_epochs",
+    "stabilise_tolerance",
 )
 """The :class:`BCConfig` fields of training for verification (recorded in every sidecar)."""
 
@@ -422,6 +423,50 @@ def _stability_boxes(
     )
 
 
+REFIT_SAMPLES = 200_000
+"""Training samples the last tightening pass refits output layers on (a seeded subset)."""
+
+
+def _stabilise(
+    scenario: Scenario,
+    dataset: Dataset,
+    val_mask: NDArray[np.bool_],
+    nets: list[ReLUNetwork],
+    fits: list[AgentFit],
+    config: BCConfig,
+) -> tuple[list[ReLUNetwork], Stabilised]:
+    """The last tightening pass (:func:`training.stability.stabilise_neurons`) over the fitted
+    networks, on the run's validation split (output layers refitted on a seeded subset of the
+    training split); each changed fit's torch module, losses and network follow it."""
+    sys_ = scenario.system
+    train_idx = np.flatnonzero(~val_mask)
+    sub = np.sort(np.random.default_rng(config.seed + 1).permutation(train_idx)[:REFIT_SAMPLES])
+    val, fit_data = [], []
+    for i in range(sys_.n_agents):
+        x, y = dataset.agent_data(i)
+        val.append((np.asarray(x[val_mask], np.float64), np.asarray(y[val_mask], np.float64)))
+        fit_data.append((np.asarray(x[sub], np.float64), np.asarray(y[sub], np.float64)))
+    movable = [i for i in range(sys_.n_agents) if i not in scenario.static_agents]
+    new, report = stabilise_neurons(
+        sys_, nets, val, config.stabilise_tolerance, fit_data=fit_data, agents=movable
+    )
+    for i, (fit, old, net) in enumerate(zip(fits, nets, new, strict=True)):
+        if net is old:
+            continue
+        linears = [m for m in fit.module if isinstance(m, nn.Linear)]
+        with torch.no_grad():  # the pass moves biases (any layer) and refits the output layer
+            for lin, b_old, b_new in zip(linears, old.biases, net.biases, strict=True):
+                lin.bias.add_(torch.as_tensor(b_new - b_old, dtype=lin.bias.dtype))
+            if len(linears) > 1:
+                linears[-1].weight.copy_(torch.as_tensor(net.weights[-1]))
+                linears[-1].bias.copy_(torch.as_tensor(net.biases[-1]))
+        x, y = dataset.agent_data(i)
+        x_tr, y_tr = np.asarray(x[~val_mask], np.float64), np.asarray(y[~val_mask], np.float64)
+        fit.network, fit.val_loss = net, report.val_after[i]
+        fit.train_loss = float(np.mean((net(x_tr) - y_tr) ** 2))
+    return new, report
+
+
 def train_bc(
     scenario: Scenario,
     dataset: Dataset,
@@ -548,6 +593,9 @@ def train_bc(
             net.biases[:-1] + (np.zeros_like(net.biases[-1]),),
             source=f"static agent_{i}",
         )
+    stabilised = None
+    if config.verifiable and not config.shared and config.stabilise_tolerance > 0:
+        nets, stabilised = _stabilise(scenario, dataset, val_mask, nets, fits, config)
     wall = time.perf_counter() - start
     policies = PolicySet.for_system(nets, sys_)
     binaries = verifier_binaries(sys_, nets) if config.count_binaries else []
@@ -565,6 +613,9 @@ def train_bc(
             "n_val": fit.n_val,
             "pruned_weights": fit.pruned,
             "weights": fit.n_weights,
+            "stabilised_neurons": []
+            if stabilised is None
+            else [list(n[1:]) for n in stabilised.neurons if n[0] == i],
             "sha256": net.sha256(),
         }
         agents.append(info)
@@ -591,6 +642,7 @@ def train_bc(
         "agents": agents,
         "config": asdict(config),
         "verifier_binaries": [b.to_dict() for b in binaries],
+        "stabilised": None if stabilised is None else stabilised.to_dict(),
         "wall_time_s": wall,
         **(extra_summary or {}),
     }

@@ -64,6 +64,12 @@ class BCConfig:
     after training (``verifiable``; 0: no pruning)."""
     finetune_epochs: int = 5
     """Epochs of fine-tuning after pruning, the pruned weights held at zero (``verifiable``)."""
+    stabilise_tolerance: float = 0.1
+    """The last tightening pass (``verifiable``, not ``shared``): the neurons still unstable
+    under the verifier's own bounds are moved, cheapest first, to one side of zero by their bias
+    (the output layer refitted by least squares), each kept while its agent's validation MSE
+    stays within ``1 + stabilise_tolerance`` of the MSE before the pass
+    (:func:`training.stability.stabilise_neurons`); 0: no pass."""
     count_binaries: bool = True
     """At the end, count the binaries the verifier will need per pair (one LP bound tightening
     per pair, :func:`training.stability.verifier_binaries`); recorded in the sidecars."""

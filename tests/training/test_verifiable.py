@@ -131,3 +131,45 @@ def test_train_bc_verifiable_flag_records_settings_and_prints_binaries(tmp_path,
     assert meta["pruned_weights"] == meta["weights"] // 4
     (pair,) = meta["verifier_binaries"]
     assert f"verifier binaries, pair 0-1 (verifiable)  {pair['binaries']} " in text
+
+
+def test_last_pass_stabilises_neurons_within_its_tolerance(si):
+    """The last tightening pass: fewer neurons are unstable under the verifier's bounds
+    afterwards and the binaries fall, the validation MSE stays within the tolerance, only biases
+    and the output layer change, and tolerance 0 never raises the MSE."""
+    from training.stability import pair_neuron_bounds, stabilise_neurons
+
+    scen, data = si
+    sys_ = scen.system
+    cfg = BCConfig(**SMALL, seed=3, verifiable=True, stabilise_tolerance=0.0)
+    plain_pass = train_bc(scen, data, cfg)
+    assert plain_pass.summary["stabilised"] is None
+    nets = list(plain_pass.policies.networks)
+    rng = np.random.default_rng(5)
+    idx = rng.permutation(len(data))
+    val = [tuple(np.asarray(a[idx[:1500]], np.float64) for a in data.agent_data(i)) for i in (0, 1)]
+    fit = [tuple(np.asarray(a[idx[1500:]], np.float64) for a in data.agent_data(i)) for i in (0, 1)]
+    _, free = stabilise_neurons(sys_, nets, val, 0.0, fit_data=fit)  # moves that cost nothing
+    assert all(a <= b for a, b in zip(free.val_after, free.val_before, strict=True))
+    _, free = stabilise_neurons(sys_, nets, val, 0.0)  # without the refit
+    assert all(a <= b for a, b in zip(free.val_after, free.val_before, strict=True))
+    new, rep = stabilise_neurons(sys_, nets, val, 5.0, fit_data=fit)
+    assert rep.neurons, "a generous tolerance moves at least one neuron"
+
+    def unstable(ns) -> int:
+        layers = pair_neuron_bounds(sys_, ns, [(0, 1)])[(0, 1)]
+        return sum(int(np.sum((lo < 0) & (hi > 0))) for a in (0, 1) for lo, hi in layers[a])
+
+    assert unstable(new) < unstable(nets)
+    before = sum(b.binaries for b in verifier_binaries(sys_, nets))
+    assert sum(b.binaries for b in verifier_binaries(sys_, new)) < before
+    for a in (0, 1):
+        assert rep.val_after[a] <= rep.val_before[a] * 6.0
+        assert rep.val_after[a] == pytest.approx(
+            float(np.mean((new[a](val[a][0]) - val[a][1]) ** 2))
+        )
+        for k, (w0, w1) in enumerate(zip(nets[a].weights, new[a].weights, strict=True)):
+            if k < len(w0) and k < len(nets[a].weights) - 1:
+                assert np.array_equal(w0, w1)  # hidden weights untouched
+            assert np.array_equal(w0 == 0, w1 == 0) or k == len(nets[a].weights) - 1
+        assert int((new[a].weights[-1] == 0).sum()) >= int((nets[a].weights[-1] == 0).sum())

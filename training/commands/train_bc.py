@@ -92,6 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.finetune_epochs,
         help=f"fine-tune epochs after pruning (default {d.finetune_epochs})",
     )
+    v.add_argument(
+        "--stabilise-tolerance",
+        type=float,
+        default=d.stabilise_tolerance,
+        help="last tightening pass: move the verifier's unstable neurons to one side of zero "
+        "while each agent's validation MSE rises by at most this share "
+        f"(default {d.stabilise_tolerance}; 0: off)",
+    )
     parser.add_argument(
         "--eval-episodes",
         type=int,
@@ -142,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         l1_weight=args.l1_weight,
         prune_fraction=args.prune_fraction,
         finetune_epochs=args.finetune_epochs,
+        stabilise_tolerance=args.stabilise_tolerance,
     )
     if args.dagger > 0:
         result, ds = dagger(
@@ -173,6 +182,9 @@ def run(args: argparse.Namespace) -> int:
         if args.verifiable:
             rows.append((f"agent_{a['agent']} pruned weights",
                          f"{a['pruned_weights']} of {a['weights']}"))  # fmt: skip
+            if s.get("stabilised") is not None:
+                rows.append((f"agent_{a['agent']} neurons stabilised (last pass)",
+                             len(a["stabilised_neurons"])))  # fmt: skip
     kind = "verifiable" if args.verifiable else "plain"
     for b in s["verifier_binaries"]:
         i, j = b["agents"]
