@@ -23,6 +23,17 @@ def add_common(parser: argparse.ArgumentParser, default_scenario: str = "rvo-pai
     )
 
 
+def add_exact_reach(parser: argparse.ArgumentParser) -> None:
+    """``--exact-reach``: the shield's exact reach test too (``ShieldWrapper(exact_reach=...)``)."""
+    parser.add_argument(
+        "--exact-reach",
+        action="store_true",
+        help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
+        "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
+        "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
+    )
+
+
 def scenario_of(args: argparse.Namespace) -> Scenario:
     """The scenario named by ``--scenario`` (ValueError for an unknown name)."""
     return make_scenario(args.scenario)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from training.commands._util import add_common, scenario_of, write_summary
+from training.commands._util import add_common, add_exact_reach, scenario_of, write_summary
 
 NAME = "evaluate"
 HELP = "evaluate a policy with and without the runtime shield (same episodes), table/JSON/plot"
@@ -39,13 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per run (default 100)")
     parser.add_argument("--horizon", type=int, default=None, help="steps ahead, tau (default 1)")
-    parser.add_argument(
-        "--exact-reach",
-        action="store_true",
-        help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
-        "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
-        "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
-    )
+    add_exact_reach(parser)
     parser.add_argument("--out", required=True, help="write both runs' metrics as JSON here")
     parser.add_argument("--plot", default=None, help="write a side-by-side bar plot (PNG) here")
 

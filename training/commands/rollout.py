@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from training.commands._util import add_common, scenario_of, table, write_summary
+from training.commands._util import add_common, add_exact_reach, scenario_of, table, write_summary
 
 NAME = "rollout"
 HELP = "evaluate a policy set: collision, goal-reach, episode length, return, imitation error"
@@ -51,13 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--horizon", type=int, default=None, help="with --shield: steps ahead, tau (default 1)"
     )
-    parser.add_argument(
-        "--exact-reach",
-        action="store_true",
-        help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
-        "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
-        "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
-    )
+    add_exact_reach(parser)
 
 
 def run(args: argparse.Namespace) -> int:
