@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import POSITION, MultiAgentSystem
-from shield.highs import new_highs
+from shield.highs import new_highs, rowwise_model
 
 __all__ = ["EmergencySearch", "SearchResult"]
 
@@ -170,30 +170,8 @@ class EmergencySearch:
                     rows_lo.append(sys_.x_low[a, s] + self.state_radius[a, s] - nxt0[a, s])
                     rows_hi.append(sys_.x_high[a, s] - self.state_radius[a, s] - nxt0[a, s])
         h = new_highs(time_limit=self.time_limit, mip_rel_gap=1e-6, mip_abs_gap=1e-9)
-        lp = highspy.HighsLp()
-        lp.num_col_ = len(cols_lo)
-        lp.num_row_ = len(rows)
-        lp.col_cost_ = cost
-        lp.col_lower_ = cols_lo
-        lp.col_upper_ = cols_hi
-        lp.row_lower_ = np.array(rows_lo, dtype=np.float64)
-        lp.row_upper_ = np.array(rows_hi, dtype=np.float64)
-        starts, index, value = [0], [], []
-        for entries in rows:
-            for col, v in sorted(entries.items()):
-                if v != 0.0:
-                    index.append(col)
-                    value.append(v)
-            starts.append(len(index))
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
-        lp.a_matrix_.num_col_ = lp.num_col_
-        lp.a_matrix_.num_row_ = lp.num_row_
-        lp.a_matrix_.start_ = np.array(starts, dtype=np.int32)
-        lp.a_matrix_.index_ = np.array(index, dtype=np.int32)
-        lp.a_matrix_.value_ = np.array(value, dtype=np.float64)
-        lp.integrality_ = [highspy.HighsVarType.kContinuous] * (n_u + 1) + [
-            highspy.HighsVarType.kInteger
-        ] * (len(risky) * n_f)
+        integer = [False] * (n_u + 1) + [True] * (len(risky) * n_f)
+        lp = rowwise_model(cols_lo, cols_hi, rows, rows_lo, rows_hi, cost=cost, integer=integer)
         h.passModel(lp)
         h.run()
         status = h.modelStatusToString(h.getModelStatus())

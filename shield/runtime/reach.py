@@ -331,36 +331,11 @@ class _Model:
         """Whether HiGHS proves the model infeasible within ``time_limit`` seconds."""
         import highspy
 
-        from shield.highs import new_highs
+        from shield.highs import new_highs, rowwise_model
 
-        inf = highspy.kHighsInf
-        n = len(self.lo)
-        lp = highspy.HighsLp()
-        lp.num_col_ = n
-        lp.num_row_ = len(self.rows)
-        lp.col_cost_ = np.zeros(n)
-        lp.col_lower_ = np.clip(np.array(self.lo), -inf, inf)
-        lp.col_upper_ = np.clip(np.array(self.hi), -inf, inf)
-        lp.row_lower_ = np.clip(np.array([r[0] for r in self.rows]), -inf, inf)
-        lp.row_upper_ = np.clip(np.array([r[1] for r in self.rows]), -inf, inf)
-        starts, index, value = [0], [], []
-        for _, _, entries in self.rows:
-            for c, v in sorted(entries.items()):
-                if v != 0.0:
-                    index.append(c)
-                    value.append(v)
-            starts.append(len(index))
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
-        lp.a_matrix_.num_col_ = n
-        lp.a_matrix_.num_row_ = len(self.rows)
-        lp.a_matrix_.start_ = np.array(starts, dtype=np.int32)
-        lp.a_matrix_.index_ = np.array(index, dtype=np.int32)
-        lp.a_matrix_.value_ = np.array(value, dtype=np.float64)
-        if any(self.integer):
-            lp.integrality_ = [
-                highspy.HighsVarType.kInteger if f else highspy.HighsVarType.kContinuous
-                for f in self.integer
-            ]
+        lp = rowwise_model(self.lo, self.hi, [r[2] for r in self.rows],
+                           [r[0] for r in self.rows], [r[1] for r in self.rows],
+                           integer=self.integer)  # fmt: skip
         # a node limit, not a time: the same box gets the same answer on any machine and load
         h = new_highs(time_limit=time_limit, mip_max_nodes=MAX_NODES)
         h.passModel(lp)
