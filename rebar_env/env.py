@@ -249,10 +249,16 @@ class RebarParallelEnv(ParallelEnv):
     # -- seeding ------------------------------------------------------------------------------
     @property
     def np_random(self) -> np.random.Generator:
-        """The environment's generator (starts and measurement noise); seeded by ``reset``."""
+        """The environment's generator (starts and measurement noise); seeded by ``reset``.
+
+        Reading it steps the generator back over the noise the core drew ahead
+        (:attr:`BatchedCore.rng`), so draws from it continue the stream of one draw per step.
+        """
         if self._np_random is None:
             self._np_random, self._np_random_seed = seeding.np_random()
             self.core.rng = self._np_random
+        elif self.core._rng is self._np_random:
+            self.core._sync_rng()
         return self._np_random
 
     # -- the API ------------------------------------------------------------------------------

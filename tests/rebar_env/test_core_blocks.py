@@ -109,3 +109,17 @@ def test_arrays_kept_across_blocks_keep_their_values():
         assert arr.tobytes() == copy.tobytes()
         for x, y in zip(rest[::2], rest[1::2], strict=True):
             assert x.tobytes() == y.tobytes()
+
+
+def test_env_np_random_stands_where_one_draw_per_step_leaves_it():
+    """Draws from ``env.np_random`` between steps continue the stream of a draw per step."""
+    ahead, per_step = parallel_env("rvo-pair-di"), parallel_env("rvo-pair-di")
+    u = {a: np.full(2, 0.3) for a in ahead.possible_agents}
+    for env in (ahead, per_step):
+        env.reset(seed=5)
+    per_step.core._can_rewind = False  # after the reset, which sets the generator
+    for _ in range(4):
+        obs = [env.step(u)[0] for env in (ahead, per_step)]
+        assert obs[0]["agent_1"].tobytes() == obs[1]["agent_1"].tobytes()
+        draws = [env.np_random.random(2) for env in (ahead, per_step)]
+        assert draws[0].tobytes() == draws[1].tobytes()
