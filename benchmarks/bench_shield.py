@@ -9,7 +9,8 @@ shield (``shield`` mode) on the same seeded episodes
 collisions after a guarded step (must be 0), after a ``next_step_safe`` step (must be 0), the
 intervention rate, the certified fraction of steps, the goal rate and the return. The backup's
 own figures (the certified pair run alone) come first. ``--horizons`` repeats the shielded runs
-with the shield certifying ``tau`` steps ahead (a ``--steps``-step certificate).
+with the shield certifying ``tau`` steps ahead (a ``--steps``-step certificate);
+``--stopping-plan`` repeats them with the shield's stopping plans (rows ``learner@tau+plan``).
 
 Everything it trains and verifies is kept in ``--work`` (default ``runs/bench-shield``): a second
 run reuses the policies and certificates (delete a folder to retrain it). The first run takes
@@ -167,11 +168,12 @@ def run(args) -> dict[str, Any]:
                 for tau in args.horizons:
                     if tau > cert.n_steps:
                         continue
-                    m = run_episodes(scenario, policy, args.episodes, args.seed,
-                                     certificate=cert, mode="shield", backup=backup,
-                                     horizon=tau, exact_reach=args.exact_reach,
-                                     **kw)  # fmt: skip
-                    entry["shielded"][f"{ln}@{tau}"] = _row(m)
+                    for plan in (False, True) if args.stopping_plan else (False,):
+                        m = run_episodes(scenario, policy, args.episodes, args.seed,
+                                         certificate=cert, mode="shield", backup=backup,
+                                         horizon=tau, exact_reach=args.exact_reach,
+                                         stopping_plan=plan, **kw)  # fmt: skip
+                        entry["shielded"][f"{ln}@{tau}{'+plan' if plan else ''}"] = _row(m)
             out["backups"][kind] = entry
         results["scenarios"][name] = out
     return results
@@ -185,7 +187,7 @@ def print_table(results: dict[str, Any]) -> list[str]:
     """The grid as text lines (also returned)."""
     lines = [f"{results['episodes']} episodes per run, seed {results['seed']}; collisions: "
              "share of episodes; after guarded / next_step_safe: counts (must be 0)"]  # fmt: skip
-    head = (f"{'scenario':<12} {'backup':<5} {'learner@tau':<12} {'alone':>7} {'shielded':>8} "
+    head = (f"{'scenario':<12} {'backup':<5} {'learner@tau':<14} {'alone':>7} {'shielded':>8} "
             f"{'guarded':>7} {'1-step':>6} {'interv.':>7} {'certif.':>7} {'goal':>7} "
             f"{'return':>7}")  # fmt: skip
     lines.append(head)
@@ -193,14 +195,14 @@ def print_table(results: dict[str, Any]) -> list[str]:
         for kind, b in s["backups"].items():
             own = b["backup_alone"]
             lines.append(
-                f"{name:<12} {kind:<5} {'(backup)':<12} {_pct(own['collision_rate']):>7} "
+                f"{name:<12} {kind:<5} {'(backup)':<14} {_pct(own['collision_rate']):>7} "
                 f"{'':>8} {'':>7} {'':>6} {'':>7} {'':>7} {_pct(own['goal_reach_rate']):>7} "
                 f"{own['mean_return']:7.2f}"
             )
             for key, m in b["shielded"].items():
                 alone = s["learners"][key.split("@")[0]]
                 lines.append(
-                    f"{name:<12} {kind:<5} {key:<12} {_pct(alone['collision_rate']):>7} "
+                    f"{name:<12} {kind:<5} {key:<14} {_pct(alone['collision_rate']):>7} "
                     f"{_pct(m['collision_rate']):>8} {m['collisions_after_guarded']!s:>7} "
                     f"{m.get('collisions_after_next_step_safe')!s:>6} "
                     f"{_pct(m['intervention_rate']):>7} {_pct(m['certified_fraction']):>7} "
@@ -226,9 +228,9 @@ def plot(results: dict[str, Any], path: str) -> None:
         for kind, b in s["backups"].items():
             for key, m in b["shielded"].items():
                 ln, tau = key.split("@")
-                if tau != "1":
+                if tau not in ("1", "1+plan"):
                     continue
-                labels.append(f"{name}\n{kind} / {ln}")
+                labels.append(f"{name}\n{kind} / {ln}{' +plan' if 'plan' in tau else ''}")
                 alone.append(s["learners"][ln]["collision_rate"])
                 shielded.append(m["collision_rate"])
                 interv.append(m["intervention_rate"])
@@ -256,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizons", default="1", help="comma list of tau (shield horizon)")
     p.add_argument("--exact-reach", action="store_true",
                    help="the shield's exact reach test too (ShieldWrapper(exact_reach=True))")
+    p.add_argument("--stopping-plan", action="store_true",
+                   help="also every shielded run with the shield's stopping plans "
+                        "(ShieldWrapper(stopping_plan=True)), rows 'learner@tau+plan'")
     p.add_argument("--steps", type=int, default=3, help="steps of the backups' certificates")
     p.add_argument("--time-limit", type=float, default=10.0, help="seconds per MILP")
     p.add_argument("--ppo-steps", type=int, default=20_000)

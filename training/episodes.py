@@ -87,6 +87,7 @@ def make_shielded_env(
     horizon: int | None = None,
     intervention_penalty: float = 0.0,
     exact_reach: bool = False,
+    stopping_plan: bool = False,
     **env_kwargs: Any,
 ) -> ShieldWrapper:
     """``ShieldWrapper(parallel_env(scenario, **env_kwargs), certificate, mode, ...)``.
@@ -101,6 +102,8 @@ def make_shielded_env(
     :param exact_reach: also accept proposals the backup's exact reach proves safe
         (:class:`shield.runtime.wrapper.ShieldWrapper`'s option: fewer interventions, much slower
         steps where it runs).
+    :param stopping_plan: apply only actions after which every agent can still come to rest
+        without a collision (:mod:`shield.runtime.plan`, ``ShieldWrapper``'s option).
     :param env_kwargs: more :func:`rebar_env.parallel_env` options.
     :raises ValueError: bad mode, or a certificate of another system.
     """
@@ -110,6 +113,7 @@ def make_shielded_env(
     return ShieldWrapper(
         parallel_env(scenario, **env_kwargs), cert, mode, backup=backup, horizon=horizon,
         intervention_penalty=intervention_penalty, exact_reach=exact_reach,
+        stopping_plan=stopping_plan,
     )  # fmt: skip
 
 
@@ -195,6 +199,7 @@ def run_episodes(
     backup: Sequence[ReLUNetwork] | None = None,
     horizon: int | None = None,
     exact_reach: bool = False,
+    stopping_plan: bool = False,
     expert: Policy | None = None,
     progress: bool = True,
     desc: str | None = None,
@@ -216,6 +221,8 @@ def run_episodes(
     :param horizon: steps ahead the shield certifies (default 1).
     :param exact_reach: with a certificate, the shield's exact reach test too
         (:func:`make_shielded_env`).
+    :param stopping_plan: with a certificate, the shield's stopping plans too
+        (:func:`make_shielded_env`).
     :param expert: if given, the imitation error of the policy's actions against it.
     :param progress: show a tqdm bar (on stderr).
     :param desc: the bar's label.
@@ -235,7 +242,8 @@ def run_episodes(
         env = parallel_env(scenario, **env_kwargs)
     else:
         env = make_shielded_env(scenario, certificate, mode, backup=backup, horizon=horizon,
-                                exact_reach=exact_reach, **env_kwargs)  # fmt: skip
+                                exact_reach=exact_reach, stopping_plan=stopping_plan,
+                                **env_kwargs)  # fmt: skip
     base = env.unwrapped
     agents = list(base.possible_agents)
     shielded = certificate is not None

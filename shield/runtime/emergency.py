@@ -28,14 +28,33 @@ import highspy
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.geometry import Polygon
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.highs import new_highs, rowwise_model
 
-__all__ = ["EmergencySearch", "SearchResult"]
+__all__ = ["EmergencySearch", "SearchResult", "separating_normals"]
 
 _INF = highspy.kHighsInf
 SAFE_MARGIN = 1e-9
 """A margin above this is a predicted miss (the test's own rounding is far below it)."""
+
+
+def separating_normals(collision: Polygon) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The unit facet normals ``g_f`` of ``C + box(r)`` for any radius ``r`` (``C``'s own facets
+    and the four axes, duplicates dropped) and ``C``'s support ``max_{x in C} g_f . x`` along each.
+
+    A box of centre ``c`` and half-widths ``r`` misses ``C`` exactly when some ``f`` has
+    ``g_f . c > support_f + |g_f| . r``.
+
+    :return: ``(F, 2)`` normals and ``(F,)`` supports.
+    """
+    norms = np.linalg.norm(collision.H, axis=1)
+    axes = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    g = np.vstack([collision.H / norms[:, None], axes])
+    # drop duplicate normals (a box's facets are the axes)
+    keep = [k for k in range(len(g)) if not any(np.allclose(g[k], g[m]) for m in range(k))]
+    support = np.concatenate([collision.d / norms, np.max(collision.vertices @ axes.T, axis=0)])
+    return g[keep], support[keep]
 
 
 @dataclass(frozen=True)
@@ -70,14 +89,7 @@ class EmergencySearch:
         growth = np.einsum("nij,nj->ni", a_pos, system.eps)  # next-position radius per agent
         self.radius = growth[self.pi] + growth[self.pj]  # (P, 2)
         self.state_radius = np.einsum("nij,nj->ni", np.abs(system.A), system.eps)  # (N, 4)
-        C = system.collision
-        norms = np.linalg.norm(C.H, axis=1)
-        axes = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-        g = np.vstack([C.H / norms[:, None], axes])
-        # drop duplicate normals (a box's facets are the axes)
-        keep = [k for k in range(len(g)) if not any(np.allclose(g[k], g[m]) for m in range(k))]
-        self.normals = g[keep]  # (F, 2)
-        support = np.concatenate([C.d / norms, np.max(C.vertices @ axes.T, axis=0)])[keep]
+        self.normals, support = separating_normals(system.collision)  # (F, 2), (F,)
         # e_pf = max over C + box(r_p) of g_f . x = support_f + |g_f| . r_p
         self.offsets = support[None, :] + self.radius @ np.abs(self.normals).T  # (P, F)
         self.b_pos = system.B[:, POSITION, :]  # (N, 2, 2)

@@ -68,6 +68,7 @@ EVENT_NAMES: tuple[str, ...] = (
     "next_step_safe",
     "no_safe_action",
     "outside_domain",
+    "stopping_plan",
 )
 """``shield_event``'s names, indexed by code: ``EVENT_NAMES[info["shield_event"]]``."""
 
@@ -83,6 +84,7 @@ EPISODE_TOTALS: tuple[str, ...] = (
     "next_step_safe",
     "no_safe_action",
     "outside_domain",
+    "stopping_plan",
     "collisions",
 )
 """The totals in ``shield_episode_<name>`` (and in the nested form's ``shield_episode``)."""

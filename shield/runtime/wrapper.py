@@ -46,6 +46,20 @@ certified ones; the wrapper checks their hashes):
       The true state is not known to be in X (the measurement does not prove it and no earlier
       prediction does): nothing is guaranteed; the same decision is made on the measurement's
       box, as a best effort.
+  ``"stopping_plan"`` (only with ``stopping_plan=True``)
+      With stopping plans (:mod:`shield.runtime.plan`), every applied action is the first of a
+      *stopping plan*: a sequence of joint actions after which every agent is at rest, such that
+      no pair can collide along it nor at rest, for every true state in a set-membership
+      estimate of the state (the previous estimate pushed through the dynamics, intersected
+      with the measurement's noise box). The decision above is tested first; the step is
+      ``"stopping_plan"`` when that decision was not a guarded one (the plan's guarantee
+      replaces the weaker ones above) or when the plan changed it (then the applied action is
+      the first of the plan closest to the proposal, or the rest of the last step's plan).
+      **Once a step has a plan, every later step has one, and no pair collides** (the rest of a
+      plan is a plan from the next estimate); guarded steps keep their own guarantee too. It
+      needs the noise to leave the rest velocity known (positions-only noise, or single
+      integrators: every shipped scenario) and holds up to the margins of
+      :mod:`shield.runtime.plan`.
 
 The domain: the true state is known to be in X when the measurement's noise box lies in X, or
 (``track_domain``) when the previous step's exact next-state prediction did, or (``trust_start``)
@@ -86,6 +100,7 @@ from shield.network import ReLUNetwork
 from shield.runtime.emergency import SAFE_MARGIN, EmergencySearch
 from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
+from shield.runtime.plan import KEEP_MARGIN, PLAN_MARGIN, StoppingPlanner
 from shield.runtime.reach import BackupReach
 from shield.runtime.stack import NetworkStack
 
@@ -98,7 +113,7 @@ _escapes`; ``circle-swap`` N = 4 with a good backup, the greedy learner's collis
 it, 55% / 46% / 44% with 1 / 2 / 3 steps)."""
 ESCAPE_CANDIDATES = 6
 """The best safe candidates tried by the look ahead, in order."""
-EVENTS = ("next_step_safe", "no_safe_action", "outside_domain")
+EVENTS = ("next_step_safe", "no_safe_action", "outside_domain", "stopping_plan")
 """The values of ``info[agent]["shield"]["event"]`` other than ``None`` (module docstring)."""
 RBPOA_COLOR = (255, 150, 0, 70)
 UNCERTIFIED_COLOR = (220, 30, 30, 110)
@@ -136,6 +151,13 @@ class ShieldWrapper(BaseParallelWrapper):
         machine, only at certified states whose proposal the RBPOA test refuses: a random or
         greedy learner on ``rvo-pair-si`` runs 15-26x fewer steps per second with it). Off (the
         default): the RBPOA test alone, decided in microseconds.
+    :param stopping_plan: apply only actions after which every agent can still come to rest
+        without a collision, for every true state in a set-membership estimate of the state
+        (:mod:`shield.runtime.plan`): the decision above is kept when it passes that test, and
+        otherwise replaced by the first action of a stopping plan closest to the proposal (a
+        small MILP), or of the last step's plan. From a start that has a plan, no pair collides
+        (module docstring, ``"stopping_plan"``). Off by default.
+    :param plan_horizon: the actions of a stopping plan (``stopping_plan``).
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
 
@@ -153,6 +175,8 @@ class ShieldWrapper(BaseParallelWrapper):
         trust_start: bool = True,
         info_format: str = "nested",
         exact_reach: bool = False,
+        stopping_plan: bool = False,
+        plan_horizon: int = 4,
     ) -> None:
         super().__init__(env)
 
@@ -223,6 +247,8 @@ class ShieldWrapper(BaseParallelWrapper):
         self._reach = (
             BackupReach(system, self.backup) if exact_reach and self.horizon == 1 else None
         )
+        self._planner = StoppingPlanner(system, plan_horizon) if stopping_plan else None
+        self._plan: NDArray | None = None  # the current stopping plan, (H, N, 2)
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
         self._no_switch.flags.writeable = False
         self._agent_pairs = [
@@ -282,6 +308,9 @@ class ShieldWrapper(BaseParallelWrapper):
             self._known_in_domain = bool(self._system.in_domain(x0).all())
         else:
             self._known_in_domain = self.trust_start
+        if self._planner is not None:
+            self._planner.box.reset(self._base.measurement)
+            self._plan = None
         self._observe()
         return obs, self._annotate(infos, proposed=None, applied=None, switched=None, event=None)
 
@@ -298,6 +327,8 @@ class ShieldWrapper(BaseParallelWrapper):
         direct = self._direct and bool(self._base.agents)
         if self.mode == "shield":
             applied, switched, event = self._shield(proposed)
+            if self._planner is not None:
+                applied, switched, event = self._keep_plan(proposed, applied, switched, event)
             if not direct:
                 actions = dict(zip(agents, applied, strict=True))  # the rows of ``applied``
         # The true state is in X now (proved by the measurement or by the last prediction); if
@@ -316,6 +347,8 @@ class ShieldWrapper(BaseParallelWrapper):
         else:
             obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
+        if self._planner is not None:
+            self._planner.box.update(self._system.clip_control(applied), self._base.measurement)
         t = self._totals
         t["steps"] += 1
         if switched is not self._no_switch and switched.any():
@@ -614,6 +647,39 @@ class ShieldWrapper(BaseParallelWrapper):
         if found is None or float(np.min(ahead.margins(nxt, found.u))) <= SAFE_MARGIN:
             return False
         return self._escapes(nxt, found.u, depth + 1)
+
+    def _keep_plan(
+        self, proposed: NDArray, u: NDArray, switched: NDArray[np.bool_], event: str | None
+    ) -> tuple[NDArray, NDArray[np.bool_], str | None]:
+        """The stopping-plan test of the decision ``u`` (``stopping_plan``, module docstring).
+
+        ``u`` is kept when applying it and then braking is a safe stopping plan from the
+        estimate; otherwise the plan of the MILP closest to the proposal is used, or the rest of
+        the last step's plan; the first action of the plan is applied. With no plan at all, ``u``
+        stays (and so does its event).
+
+        :return: the applied actions, the switched agents, the event (``"stopping_plan"`` when a
+            plan decides a step the certificate's guarded path did not).
+        """
+        planner = self._planner
+        proposed = self._system.clip_control(proposed)
+        lo, hi = planner.box.lo, planner.box.hi
+        candidate = planner.braking(lo, hi, u)
+        if planner.margin(lo, hi, candidate) > PLAN_MARGIN:
+            self._plan = candidate
+            return u, switched, event if event is None else "stopping_plan"
+        plan = planner.solve(lo, hi, proposed)
+        if plan is None or not planner.margin(lo, hi, plan) > PLAN_MARGIN:
+            plan = None
+            if self._plan is not None:
+                tail = planner.shift(self._plan)
+                if planner.margin(lo, hi, tail) > KEEP_MARGIN:
+                    plan = tail
+        self._plan = plan
+        if plan is None:
+            return u, switched, event
+        applied = plan[0].copy()
+        return applied, _differs(applied, proposed), "stopping_plan"
 
     def _brake(self, y: NDArray) -> NDArray[np.float64]:
         """The joint action that brings every agent's next velocity closest to 0 (least squares

@@ -10,23 +10,14 @@ outside the domain), and must agree on every applied action, reward and info.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
 import rebar_env
-from rebar_env import Polygon, unit_directions
-from shield.certificate import (
-    PairEntry,
-    StepEntry,
-    build_certificate,
-    step_verified_safe,
-    write_certificate,
-)
-from shield.network import ReLUNetwork, save_network
 from shield.runtime.wrapper import ShieldWrapper
+from tests.shield.helpers import box_certificate
 
 
 class ReferenceShield(ShieldWrapper):
@@ -121,34 +112,6 @@ class ReferenceShield(ShieldWrapper):
         return infos
 
 
-def _box_certificate(folder: Path, n_agents: int, radius: float) -> Path:
-    """Box RBPOAs for every pair of ``circle-swap`` and braking, slightly random backups.
-
-    Not a verified certificate: only the shield's bookkeeping is compared here.
-    """
-    system = rebar_env.make_scenario("circle-swap", n_agents=n_agents).system
-    rng = np.random.default_rng(3)
-    d_in = system.joint_state_dim
-    nets, paths = [], []
-    for a in range(n_agents):
-        # brake (u = -v, as relu(v) - relu(-v)) plus a little of 8 random units
-        w1, w2 = rng.normal(size=(12, d_in)) * 0.3, rng.normal(size=(2, 12)) * 0.05
-        w1[:4] = 0.0
-        w1[[0, 1, 2, 3], [4 * a + 2, 4 * a + 2, 4 * a + 3, 4 * a + 3]] = (1.0, -1.0, 1.0, -1.0)
-        w2[:, :4] = ((-1.0, 1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 1.0))
-        net = ReLUNetwork((w1, w2), (np.zeros(12), np.zeros(2)))
-        paths.append(str(save_network(net, folder / f"agent_{a}.npz")))
-        nets.append(net)
-    dirs = unit_directions(16)
-    offs = Polygon.box(radius).support(dirs).tolist()
-    safe = step_verified_safe(system.collision, dirs, offs, False)
-    step = StepEntry(dirs, tuple(offs), False, ("optimal",) * len(dirs), safe)
-    pairs = [PairEntry((i, j), (step,), 0.0, safe) for i, j in system.pairs]
-    out = folder / "certificate.json"
-    write_certificate(out, build_certificate(system, nets, paths, dirs, pairs))
-    return out
-
-
 def _same(x: Any, y: Any) -> bool:
     """Equal values (arrays element-wise), types and keys; ``latency_us`` is a timing."""
     if isinstance(x, dict):
@@ -181,7 +144,7 @@ def _proposal(rng: np.random.Generator, env: ShieldWrapper, kind: int) -> dict:
                                                     ("flag", True)])  # fmt: skip
 def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
     n = 5
-    cert = _box_certificate(tmp_path, n, radius=1.2)
+    cert = box_certificate(tmp_path, n, radius=1.2)
 
     def make(cls):
         env = rebar_env.parallel_env("circle-swap", n_agents=n, max_steps=60)
@@ -221,7 +184,7 @@ def test_fast_paths_match_the_general_loop(tmp_path, mode, track_domain):
 
 @pytest.mark.parametrize("mode", ["flag", "shield"])
 def test_bad_actions_raise_the_envs_errors(tmp_path, mode):
-    cert = _box_certificate(tmp_path, 3, radius=1.2)
+    cert = box_certificate(tmp_path, 3, radius=1.2)
     env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3), cert, mode=mode)
     env.reset(seed=0)
     good = {a: np.zeros(2) for a in env.possible_agents}

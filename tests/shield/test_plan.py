@@ -1,0 +1,174 @@
+"""Stopping plans (:mod:`shield.runtime.plan`): the estimate contains the true state, a plan the
+check calls safe is safe for every sampled true state, the MILP finds plans where braking fails,
+plans carry over from step to step, and the shield with them never lets a learner collide."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import rebar_env
+from rebar_env.system import POSITION
+from shield.runtime.plan import PLAN_MARGIN, StateBox, StoppingPlanner
+from shield.runtime.wrapper import ShieldWrapper
+from tests.shield.helpers import box_certificate
+from training.episodes import episode_seeds, run_episodes
+from training.learners import GreedyPolicy
+
+
+def _true_states(rng, lo, hi, n):
+    return rng.uniform(lo, hi, (n, *lo.shape))
+
+
+def _collides(system, x) -> np.ndarray:
+    return system.in_collision(x).any(axis=-1)
+
+
+def test_estimate_contains_the_true_state_inside_and_outside_x():
+    """Over random and runaway episodes (agent 0 accelerating until it leaves X, where the env
+    clips its measurement), the box always contains the true state and stays bounded; inside X
+    it is never wider than the measurement's noise box."""
+    env = rebar_env.parallel_env("circle-swap", n_agents=3, max_steps=40)
+    system = env.unwrapped.system
+    box = StateBox(system)
+    rng = np.random.default_rng(0)
+    outside = 0
+    for episode in range(6):
+        env.reset(seed=episode)
+        base = env.unwrapped
+        box.reset(base.measurement)
+        while env.agents:
+            u = rng.uniform(-1.0, 1.0, (3, 2))
+            if episode % 2:
+                u[0] = (1.0, 1.0)  # runs away: leaves X within a few steps
+            env.step({a: u[k] for k, a in enumerate(env.possible_agents)})
+            assert box.update(system.clip_control(u), base.measurement)
+            x = base.true_state
+            assert np.all(box.lo <= x) and np.all(x <= box.hi)
+            assert np.isfinite(box.lo).all() and np.isfinite(box.hi).all()
+            inside = system.in_domain(x).all()
+            outside += not inside
+            if inside:
+                assert np.all(box.hi - box.lo <= 2 * system.eps + 1e-6)
+    assert outside > 20  # the runaway episodes did leave X
+    assert box.resets == 0
+
+
+def _crowded(rng, n_agents):
+    y = np.zeros((n_agents, 4))
+    y[:, POSITION] = rng.uniform(-1.5, 1.5, (n_agents, 2))
+    y[:, 2:] = rng.uniform(-1.0, 1.0, (n_agents, 2))
+    return y
+
+
+def test_a_plan_the_check_calls_safe_is_safe_for_every_sampled_true_state():
+    """Plans from the MILP and braking plans with a positive margin: 2,000 true states sampled in
+    the box each, stepped through the plan and 30 zero-control steps by the system's dynamics:
+    no pair collides, and the agents are at rest at the end."""
+    system = rebar_env.make_scenario("circle-swap", n_agents=3).system
+    planner = StoppingPlanner(system, horizon=4)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(40):
+        y = _crowded(rng, 3)
+        if _collides(system, y):
+            continue
+        lo, hi = y - system.eps, y + system.eps
+        target = rng.uniform(-1.0, 1.0, (3, 2))
+        for plan in (planner.solve(lo, hi, target), planner.braking(lo, hi, target)):
+            if plan is None or not planner.margin(lo, hi, plan) > 0:
+                continue
+            checked += 1
+            x = _true_states(rng, lo, hi, 2000)
+            for k in range(len(plan) + 30):
+                x = system.step(x, plan[k] if k < len(plan) else np.zeros((3, 2)))
+                assert not _collides(system, x).any()
+            rest = system.step(x, np.zeros((3, 2)))
+            assert np.abs(rest[..., POSITION] - x[..., POSITION]).max() < 1e-6
+    assert checked >= 15
+
+
+def test_the_milp_finds_a_plan_where_braking_collides():
+    """Two double integrators head-on 1.5 apart at full speed: braking stops them 0.5 apart, in
+    collision; swerving sideways is safe, and the MILP finds it, close to the target."""
+    system = rebar_env.make_scenario("circle-swap", n_agents=2).system  # |u| <= 1, dt 0.5
+    planner = StoppingPlanner(system, horizon=4)
+    y = np.array([[0.0, 0.0, 1.0, 0.0], [1.5, 0.0, -1.0, 0.0]])
+    lo, hi = y - system.eps, y + system.eps
+    ahead = np.array([[1.0, 0.0], [-1.0, 0.0]])  # the learner: full speed ahead
+    assert planner.margin(lo, hi, planner.braking(lo, hi, ahead)) < 0
+    assert planner.margin(lo, hi, planner.braking(lo, hi, -ahead)) < 0  # braking hard too
+    plan = planner.solve(lo, hi, ahead)
+    assert plan is not None
+    assert planner.margin(lo, hi, plan) > PLAN_MARGIN
+    assert np.abs(plan[0, :, 1]).max() > 0.1  # it swerves
+
+
+def test_a_plan_carries_over_to_the_next_estimate():
+    """From a plan's first step (a true state in the box, a new noisy measurement), the rest of
+    the plan is safe from the next estimate with at least the plan's margin (the shield never
+    loses a plan it had)."""
+    system = rebar_env.make_scenario("circle-swap", n_agents=3).system
+    planner = StoppingPlanner(system, horizon=4)
+    rng = np.random.default_rng(2)
+    carried = 0
+    for _ in range(40):
+        y = _crowded(rng, 3)
+        box = planner.box
+        box.lo, box.hi = y - system.eps, y + system.eps
+        plan = planner.solve(box.lo, box.hi, rng.uniform(-1.0, 1.0, (3, 2)))
+        if plan is None:
+            continue
+        before = planner.margin(box.lo, box.hi, plan)
+        if not before > PLAN_MARGIN:
+            continue
+        x = _true_states(rng, box.lo, box.hi, 1)[0]
+        for _ in range(3):  # follow the plan for three steps
+            x = system.step(x, plan[0])
+            meas = system.measure(x, rng)
+            assert box.update(plan[0], meas[None])
+            plan = planner.shift(plan)
+            after = planner.margin(box.lo, box.hi, plan)
+            assert after >= before - 1e-7
+            before = after
+        carried += 1
+    assert carried >= 15
+
+
+def test_available_only_where_rest_is_certain():
+    """A double integrator with velocity noise cannot be known to be at rest: no plan."""
+    for name in ("rvo-pair-si", "rvo-pair-di", "circle-swap"):
+        assert StoppingPlanner(rebar_env.make_scenario(name).system).available, name
+    system = rebar_env.make_scenario("rvo-pair-di").system
+    noisy = dataclasses.replace(system, eps=np.full((2, 4), 0.1))
+    assert not StoppingPlanner(noisy).available
+    y = np.array([[1.0, 1.0, 0.0, 0.0], [8.0, 8.0, 0.0, 0.0]])
+    assert StoppingPlanner(noisy).solve(y - 0.1, y + 0.1, np.zeros((2, 2))) is None
+
+
+@pytest.mark.parametrize("n_agents", [4])
+def test_the_shield_with_plans_stops_a_greedy_learner_colliding(tmp_path, n_agents):
+    """``circle-swap`` with four greedy agents driving through the centre: alone they collide;
+    shielded with stopping plans (over a certificate of braking backups that is not verified
+    safe), no episode collides and every step has a plan."""
+    scenario = rebar_env.make_scenario("circle-swap", n_agents=n_agents)
+    greedy = GreedyPolicy(scenario)
+    alone = run_episodes(scenario, greedy, 8, 3, progress=False)
+    assert alone["collision_rate"] > 0.5
+    cert = box_certificate(tmp_path, n_agents, radius=1.2)
+    env = ShieldWrapper(rebar_env.parallel_env(scenario), cert, mode="shield",
+                        stopping_plan=True)  # fmt: skip
+    collided, planless = 0, 0
+    for seed in episode_seeds(3, 8):
+        obs, _ = env.reset(seed=int(seed))
+        hit = False
+        while env.agents:
+            u = greedy(np.stack([obs[a] for a in env.possible_agents])[None])[0]
+            obs, _, _, _, infos = env.step(dict(zip(env.possible_agents, u, strict=True)))
+            hit |= bool(env.unwrapped.pair_collisions.any())
+            planless += env._plan is None
+        collided += hit
+    assert collided == 0
+    assert planless == 0
