@@ -247,7 +247,8 @@ class ShieldWrapper(BaseParallelWrapper):
         self._reach = (
             BackupReach(system, self.backup) if exact_reach and self.horizon == 1 else None
         )
-        self._planner = StoppingPlanner(system, plan_horizon) if stopping_plan else None
+        planning = stopping_plan and mode == "shield"  # flag mode decides nothing
+        self._planner = StoppingPlanner(system, plan_horizon) if planning else None
         self._plan: NDArray | None = None  # the current stopping plan, (H, N, 2)
         self._no_switch = np.zeros(system.n_agents, dtype=bool)
         self._no_switch.flags.writeable = False

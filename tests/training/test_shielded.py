@@ -18,7 +18,7 @@ import rebar_env
 from training.callbacks import ShieldStatsCallback
 from training.cli import main
 from training.compare import compare_shielded
-from training.episodes import run_episodes
+from training.episodes import EVENTS, run_episodes
 from training.learners import RandomPolicy, resolve_policy
 from training.policies import load_policy_set
 from training.rl import train_rl_shielded
@@ -156,12 +156,27 @@ def test_evaluate_command_end_to_end(cert_path, tmp_path, capsys):
     for m in (free, guarded):
         _check_rates(m)
         assert m["episodes"] == 12 and m["seed"] == 2
-        assert set(m["events"]) == {"next_step_safe", "no_safe_action", "outside_domain"}
+        assert set(m["events"]) == set(EVENTS)
     assert free["intervention_rate"] == 0 and free["agent_interventions"] == 0
     assert sum(free["events"].values()) == 0
     assert guarded["collisions_after_guarded"] == 0
     assert guarded["intervention_rate"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_evaluate_with_stopping_plans(cert_path, tmp_path, capsys):
+    """``rebar evaluate --stopping-plan``: the random learner collides alone in some of these
+    episodes; shielded with stopping plans in none, and the plans decide some of its steps."""
+    out = tmp_path / "ev.json"
+    args = ["evaluate", "--scenario", SCENARIO, "--policy", "random", "--shield", str(cert_path),
+            "--episodes", "20", "--seed", "1", "--out", str(out), "--stopping-plan"]  # fmt: skip
+    assert main([*args, "--no-progress"]) == 0
+    res = json.loads(out.read_text())
+    free, guarded = res["unshielded"], res["shielded"]
+    assert free["collision_rate"] > 0
+    assert guarded["collision_rate"] == 0
+    assert guarded["events"]["stopping_plan"] > 0
+    assert free["events"]["stopping_plan"] == 0  # flag mode decides nothing
 
 
 def test_the_backup_as_learner_is_only_overridden_when_it_would_collide(cert_path, backup_dir):

@@ -23,14 +23,22 @@ def add_common(parser: argparse.ArgumentParser, default_scenario: str = "rvo-pai
     )
 
 
-def add_exact_reach(parser: argparse.ArgumentParser) -> None:
-    """``--exact-reach``: the shield's exact reach test too (``ShieldWrapper(exact_reach=...)``)."""
+def add_shield_options(parser: argparse.ArgumentParser) -> None:
+    """The shield's optional tests: ``--exact-reach`` and ``--stopping-plan`` (the
+    ``ShieldWrapper`` options of the same names)."""
     parser.add_argument(
         "--exact-reach",
         action="store_true",
         help="with the shield, horizon 1: also accept a proposal the backup's exact reach (a "
         "MILP per pair over the predicted box) proves safe: fewer interventions on a safe "
         "learner, at 0.1-1 s per step where it runs (default: the RBPOA test alone)",
+    )
+    parser.add_argument(
+        "--stopping-plan",
+        action="store_true",
+        help="with the shield: apply only actions after which every agent can still come to "
+        "rest with no pair able to collide (a set-membership state estimate and a small MILP "
+        "where braking does not do): no collision once a step has such a plan",
     )
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from training.commands._util import add_common, add_exact_reach, scenario_of, write_summary
+from training.commands._util import add_common, add_shield_options, scenario_of, write_summary
 
 NAME = "evaluate"
 HELP = "evaluate a policy with and without the runtime shield (same episodes), table/JSON/plot"
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes per run (default 100)")
     parser.add_argument("--horizon", type=int, default=None, help="steps ahead, tau (default 1)")
-    add_exact_reach(parser)
+    add_shield_options(parser)
     parser.add_argument("--out", required=True, help="write both runs' metrics as JSON here")
     parser.add_argument("--plot", default=None, help="write a side-by-side bar plot (PNG) here")
 
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     policy, description = resolve_policy(args.policy, scenario, seed=args.seed)
     result = compare_shielded(scenario, policy, args.shield, args.episodes, args.seed,
                               horizon=args.horizon, exact_reach=args.exact_reach,
+                              stopping_plan=args.stopping_plan,
                               progress=args.progress)  # fmt: skip
     result["policy"] = description
     if args.plot:

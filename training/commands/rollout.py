@@ -10,7 +10,13 @@ from __future__ import annotations
 
 import argparse
 
-from training.commands._util import add_common, add_exact_reach, scenario_of, table, write_summary
+from training.commands._util import (
+    add_common,
+    add_shield_options,
+    scenario_of,
+    table,
+    write_summary,
+)
 
 NAME = "rollout"
 HELP = "evaluate a policy set: collision, goal-reach, episode length, return, imitation error"
@@ -51,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--horizon", type=int, default=None, help="with --shield: steps ahead, tau (default 1)"
     )
-    add_exact_reach(parser)
+    add_shield_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     expert = get_expert(args.expert, scenario)
     shield = {} if not args.shield else dict(certificate=args.shield, mode=args.mode,
                                              horizon=args.horizon,
-                                             exact_reach=args.exact_reach)  # fmt: skip
+                                             exact_reach=args.exact_reach,
+                                             stopping_plan=args.stopping_plan)  # fmt: skip
     metrics = run_episodes(scenario, policy, args.episodes, args.seed, expert=expert,
                            progress=args.progress, gif=args.gif, **shield)  # fmt: skip
     metrics["policies"] = description
