@@ -148,13 +148,14 @@ def run_shielded(
     """Steps/s of the plain env and of the ShieldWrapper (flag, shield), side by side.
 
     Two learners: ``hold`` (zero controls: the shield accepts every proposal after one
-    prediction) and ``random`` (uniform controls: most proposals are refused and replaced).
+    prediction) and ``random`` (uniform controls: most proposals are refused and replaced); the
+    ``plan-`` runs are the shield with stopping plans.
     The four envs take turns in blocks of ``block`` steps (the order rotating), so that all of
     them see the same machine: on a noisy machine the plain env alone varies by 2x from one
     second to the next. Each repeat runs ``n_steps`` steps of every env and gives one ratio per
     mode (its seconds over the plain env's); the figures are medians over the repeats.
     """
-    runs = ("plain", "flag", "shield-hold", "shield-random")
+    runs = ("plain", "flag", "shield-hold", "shield-random", "plan-hold", "plan-random")
     rates: dict[str, list[float]] = {k: [] for k in runs}
     ratios: dict[str, list[float]] = {k: [] for k in runs}
     with tempfile.TemporaryDirectory() as folder:
@@ -168,7 +169,12 @@ def run_shielded(
             "flag": _Runner(ShieldWrapper(make(), cert), "random"),
             "shield-hold": _Runner(ShieldWrapper(make(), cert, mode="shield"), "hold"),
             "shield-random": _Runner(ShieldWrapper(make(), cert, mode="shield"), "random"),
-        }
+            # with stopping plans (ShieldWrapper(stopping_plan=True))
+            "plan-hold": _Runner(ShieldWrapper(make(), cert, mode="shield", stopping_plan=True),
+                                 "hold"),
+            "plan-random": _Runner(ShieldWrapper(make(), cert, mode="shield", stopping_plan=True),
+                                   "random"),
+        }  # fmt: skip
         for runner in runners.values():
             runner.run(block)  # warm up (compiled kernels, caches)
         order = list(runs)
@@ -176,7 +182,8 @@ def run_shielded(
             seconds = dict.fromkeys(runs, 0.0)
             blocks = max(1, n_steps // block)
             for b in range(blocks):
-                for k in order[b % 4 :] + order[: b % 4]:
+                turn = b % len(order)
+                for k in order[turn:] + order[:turn]:
                     seconds[k] += runners[k].run(block)
             for k in runs:
                 rates[k].append(blocks * block / seconds[k])
@@ -209,7 +216,7 @@ def main() -> None:
     print("paper (Gurobi LP): 1400 us per pair")
     shielded = run_shielded()
     print(f"N={shielded['n_agents']} env steps/s (ratio to the plain env):")
-    for k in ("plain", "flag", "shield-hold", "shield-random"):
+    for k in ("plain", "flag", "shield-hold", "shield-random", "plan-hold", "plan-random"):
         lo, hi = shielded[f"{k}_ratio_range"]
         print(
             f"  {k:14s} {shielded[f'{k}_steps_per_s']:8.0f}  {shielded[f'{k}_ratio']:.2f}"

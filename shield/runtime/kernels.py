@@ -18,9 +18,18 @@ per machine (``cache=True`` keeps them in ``__pycache__``); inputs must be C-con
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
-__all__ = ["check_state", "pairs_separated", "proposal_clear", "stacked_forward"]
+__all__ = [
+    "box_update",
+    "centre_radius",
+    "check_state",
+    "pairs_separated",
+    "plan_margin",
+    "proposal_clear",
+    "stacked_forward",
+]
 
 
 @njit(cache=True, nogil=True)
@@ -149,3 +158,148 @@ def stacked_forward(x, w_ts, bs):
     for k in range(depth):
         h = _stacked_layer(h, w_ts[k], bs[k], k < depth - 1)
     return h
+
+
+@njit(cache=True, nogil=True)
+def centre_radius(lo, hi, pad):
+    """A centre and radius whose box contains ``[lo, hi]`` (``(N, 4)``): the radius padded by
+    ``pad`` against the rounding of the centre, exact (0) where ``lo == hi``."""
+    centre = 0.5 * (lo + hi)
+    radius = np.empty_like(centre)
+    for a in range(lo.shape[0]):
+        for r in range(lo.shape[1]):
+            w = max(hi[a, r] - centre[a, r], centre[a, r] - lo[a, r])
+            radius[a, r] = w + pad if w > 0 else 0.0
+    return centre, radius
+
+
+@njit(cache=True, nogil=True)
+def plan_margin(
+    centre0, radius0, plan, brake_from, A, B, c, abs_a, pad, gain, u_lo, u_hi,
+    zero, pi, pj, normals, support, abs_normals, n_rest, stop_tol, out_plan,
+):  # fmt: skip
+    """The worst margin of a stopping plan (:meth:`shield.runtime.plan.StoppingPlanner.margin`).
+
+    From the box of centre ``centre0`` and radius ``radius0`` (``(N, 4)``), apply ``plan``
+    (``(H, N, 2)``, in U), then ``n_rest`` zero controls (``zero``, ``(N, 2)``), pushing the
+    centre through the dynamics and the radius through ``|A|`` plus ``pad`` per step; at every
+    step, the smallest over pairs of ``max_f (g_f . rel - support_f - |g_f| . rad)``. From step
+    ``brake_from`` on (if ``>= 0``) the plan's actions are replaced by the braking law
+    (``-gain (A_v x + c_v)`` clipped to U). ``out_plan`` receives the actions applied. Returns
+    ``-inf`` when a position moves more than ``stop_tol`` in a step after the plan.
+    """
+    n = centre0.shape[0]
+    n_h = plan.shape[0]
+    centre = centre0.copy()
+    radius = radius0.copy()
+    nxt = np.empty_like(centre)
+    rnext = np.empty_like(radius)
+    rest = np.empty((n, 2))
+    u = np.empty((n, 2))
+    worst = np.inf
+    for k in range(n_h + n_rest):
+        for a in range(n):
+            for q in range(2):
+                if k >= n_h:
+                    u[a, q] = zero[a, q]
+                elif 0 <= brake_from <= k:
+                    v = 0.0
+                    for r in range(2):
+                        drift = c[a, 2 + r]
+                        for s in range(4):
+                            drift += A[a, 2 + r, s] * centre[a, s]
+                        v -= gain[a, q, r] * drift
+                    u[a, q] = min(max(v, u_lo[a, q]), u_hi[a, q])
+                else:
+                    u[a, q] = plan[k, a, q]
+                if k < n_h:
+                    out_plan[k, a, q] = u[a, q]
+        for a in range(n):
+            for r in range(4):
+                x = c[a, r]
+                w = pad
+                for s in range(4):
+                    x += A[a, r, s] * centre[a, s]
+                    w += abs_a[a, r, s] * radius[a, s]
+                x += B[a, r, 0] * u[a, 0] + B[a, r, 1] * u[a, 1]
+                nxt[a, r] = x
+                rnext[a, r] = w
+        centre[:, :] = nxt
+        radius[:, :] = rnext
+        for p in range(pi.shape[0]):
+            i, j = pi[p], pj[p]
+            dx = centre[j, 0] - centre[i, 0]
+            dy = centre[j, 1] - centre[i, 1]
+            rx = radius[i, 0] + radius[j, 0]
+            ry = radius[i, 1] + radius[j, 1]
+            best = -np.inf
+            for f in range(normals.shape[0]):
+                m = (normals[f, 0] * dx + normals[f, 1] * dy - support[f]
+                     - abs_normals[f, 0] * rx - abs_normals[f, 1] * ry)  # fmt: skip
+                if m > best:
+                    best = m
+            if best < worst:
+                worst = best
+        if k >= n_h - 1:
+            if k >= n_h:
+                for a in range(n):
+                    if (abs(centre[a, 0] - rest[a, 0]) > stop_tol
+                            or abs(centre[a, 1] - rest[a, 1]) > stop_tol):  # fmt: skip
+                        return -np.inf
+            for a in range(n):
+                rest[a, 0] = centre[a, 0]
+                rest[a, 1] = centre[a, 1]
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def box_update(lo, hi, u, meas, A, B, c, abs_a, pad, eps, x_low, x_high):
+    """Advance the set-membership box ``[lo, hi]`` (``(N, 4)``, in place) by the controls ``u``
+    and intersect it with the measurements ``meas`` (``(M, N, 4)``)
+    (:meth:`shield.runtime.plan.StateBox.update`). Returns False (and leaves the measurements'
+    box) when the two do not meet."""
+    n = lo.shape[0]
+    finite = True
+    for a in range(n):
+        for r in range(4):
+            if not (np.isfinite(lo[a, r]) and np.isfinite(hi[a, r])):
+                finite = False
+    p_lo = np.full((n, 4), -np.inf)
+    p_hi = np.full((n, 4), np.inf)
+    if finite:
+        centre, radius = centre_radius(lo, hi, pad)
+        for a in range(n):
+            for r in range(4):
+                x = c[a, r]
+                w = pad
+                for s in range(4):
+                    x += A[a, r, s] * centre[a, s]
+                    w += abs_a[a, r, s] * radius[a, s]
+                x += B[a, r, 0] * u[a, 0] + B[a, r, 1] * u[a, 1]
+                p_lo[a, r] = x - w
+                p_hi[a, r] = x + w
+    m_lo = np.full((n, 4), -np.inf)
+    m_hi = np.full((n, 4), np.inf)
+    for m in range(meas.shape[0]):
+        for a in range(n):
+            for r in range(4):
+                y = meas[m, a, r]
+                slack = eps[a, r] + (1e-12 * (1.0 + abs(y)) if eps[a, r] > 0 else 0.0)
+                if y > x_low[a, r]:
+                    m_lo[a, r] = max(m_lo[a, r], y - slack)
+                if y < x_high[a, r]:
+                    m_hi[a, r] = min(m_hi[a, r], y + slack)
+    consistent = True
+    for a in range(n):
+        for r in range(4):
+            if max(p_lo[a, r], m_lo[a, r]) > min(p_hi[a, r], m_hi[a, r]):
+                consistent = False
+    for a in range(n):
+        for r in range(4):
+            if consistent:
+                lo[a, r] = max(p_lo[a, r], m_lo[a, r])
+                hi[a, r] = min(p_hi[a, r], m_hi[a, r])
+            else:
+                lo[a, r] = m_lo[a, r]
+                hi[a, r] = m_hi[a, r]
+    return consistent

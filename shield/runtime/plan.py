@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from rebar_env.system import POSITION, MultiAgentSystem
 from shield.highs import new_highs, rowwise_model
 from shield.runtime.emergency import separating_normals
+from shield.runtime.kernels import box_update, centre_radius, plan_margin
 
 __all__ = ["KEEP_MARGIN", "PLAN_MARGIN", "STOP_TOL", "StateBox", "StoppingPlanner"]
 
@@ -81,52 +82,44 @@ class StateBox:
         self.lo = np.full(system.x_low.shape, -np.inf)
         self.hi = np.full(system.x_low.shape, np.inf)
         self.resets = 0  # measurements that contradicted the prediction (a model mismatch)
-
-    def measured(self, measurements: NDArray) -> tuple[NDArray, NDArray]:
-        """The box the measurements ``(M, N, 4)`` prove: ``y +- eps`` (padded for the rounding
-        of ``x + e``), unbounded on the side where the env clipped ``y`` to X."""
-        sys_ = self.system
-        y = np.asarray(measurements, dtype=np.float64).reshape((-1, *sys_.x_low.shape))
-        pad = np.where(sys_.eps > 0, 1e-12 * (1.0 + np.abs(y)), 0.0)
-        lo = np.where(y <= sys_.x_low, -np.inf, y - sys_.eps - pad)
-        hi = np.where(y >= sys_.x_high, np.inf, y + sys_.eps + pad)
-        return lo.max(axis=0), hi.min(axis=0)
-
-    def predicted(self, lo: NDArray, hi: NDArray, u: NDArray) -> tuple[NDArray, NDArray]:
-        """The box of every ``A x + B u + c``, ``x`` in ``[lo, hi]`` (``u`` in U), padded."""
-        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-            full = np.full(lo.shape, np.inf)
-            return -full, full
-        centre, radius = self.centre_radius(lo, hi)
-        nxt = self.system.step(centre, u, clipped=True)
-        r = np.einsum("nij,nj->ni", self.abs_a, radius) + self.pad
-        return nxt - r, nxt + r
+        n = system.n_agents
+        f64 = np.ascontiguousarray
+        self._zero = np.zeros((n, 2))
+        self._constants = (
+            f64(system.A, dtype=np.float64), f64(system.B, dtype=np.float64),
+            f64(system.c, dtype=np.float64), f64(self.abs_a, dtype=np.float64), self.pad,
+            f64(system.eps, dtype=np.float64), f64(system.x_low, dtype=np.float64),
+            f64(system.x_high, dtype=np.float64),
+        )  # fmt: skip
 
     def centre_radius(self, lo: NDArray, hi: NDArray) -> tuple[NDArray, NDArray]:
         """A centre and radius whose box contains ``[lo, hi]`` (the radius padded for rounding)."""
-        centre = 0.5 * (lo + hi)
-        radius = np.maximum(hi - centre, centre - lo)
-        return centre, np.where(radius > 0, radius + self.pad, 0.0)
+        return centre_radius(np.ascontiguousarray(lo), np.ascontiguousarray(hi), self.pad)
 
     def reset(self, measurements: NDArray) -> None:
-        """Start from the measurements' box (an episode's first measurement)."""
-        self.lo, self.hi = self.measured(measurements)
+        """Start from the measurements' box (an episode's first measurement): ``y +- eps``
+        (padded for the rounding of ``x + e``), unbounded on the side where the env clipped
+        ``y`` to X."""
+        self.lo = np.full(self.system.x_low.shape, -np.inf)
+        self.hi = np.full(self.system.x_low.shape, np.inf)
+        self.update(self._zero, measurements)
 
     def update(self, u: NDArray, measurements: NDArray) -> bool:
-        """Advance by the applied actions ``u`` (in U) and intersect with the new measurements.
+        """Advance by the applied actions ``u`` (in U): the box of every ``A x + B u + c``, ``x``
+        in the box (interval arithmetic, padded), intersected with the new measurements' box.
 
+        :param measurements: ``(M, N, 4)`` (or ``(N, 4)``), every measurement of the step.
         :return: False when they contradict the prediction (the estimate restarts from the
             measurements; the noise or the dynamics are not the system's).
         """
-        p_lo, p_hi = self.predicted(self.lo, self.hi, u)
-        m_lo, m_hi = self.measured(measurements)
-        lo, hi = np.maximum(p_lo, m_lo), np.minimum(p_hi, m_hi)
-        if np.any(lo > hi):
-            self.lo, self.hi = m_lo, m_hi
-            self.resets += 1
-            return False
-        self.lo, self.hi = lo, hi
-        return True
+        sys_ = self.system
+        meas = np.ascontiguousarray(measurements, dtype=np.float64).reshape(
+            (-1, *sys_.x_low.shape)
+        )
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        ok = box_update(self.lo, self.hi, u, meas, *self._constants)
+        self.resets += not ok
+        return bool(ok)
 
 
 @dataclass(frozen=True)
@@ -178,6 +171,14 @@ class StoppingPlanner:
         # integrators)
         self.rest_rows, self.available = self._rest_condition()
         self.linear = self._linear(self.horizon)
+        f64 = np.ascontiguousarray
+        self._kernel_args = (
+            *self.box._constants[:4], self.box.pad, f64(self._brake_gain),
+            f64(np.broadcast_to(system.u_low, (n, 2)), dtype=np.float64),
+            f64(np.broadcast_to(system.u_high, (n, 2)), dtype=np.float64), f64(self.zero),
+            self.pi.astype(np.int64), self.pj.astype(np.int64), f64(self.normals),
+            f64(self.support), f64(self.abs_normals), REST_STEPS, STOP_TOL,
+        )  # fmt: skip
 
     # -- the rest condition and the linear predictions --------------------------------------------
     def _rest_condition(self) -> tuple[list[tuple[NDArray, NDArray]], bool]:
@@ -221,27 +222,27 @@ class StoppingPlanner:
             G[k, k - 1] = sys_.B
         return _Linear(F, G, h)
 
-    # -- numpy: the check that decides --------------------------------------------------------
-    def brake(self, centre: NDArray) -> NDArray[np.float64]:
-        """The braking law at ``centre``: each agent's control bringing its next velocity closest
-        to 0 (least squares), clipped to U (0 for single integrators)."""
-        sys_ = self.system
-        vel = slice(2, 4)
-        drift = np.einsum("nij,nj->ni", sys_.A[:, vel, :], centre) + sys_.c[:, vel]
-        return sys_.clip_control(-np.einsum("nij,nj->ni", self._brake_gain, drift))
+    # -- the check that decides (compiled: shield.runtime.kernels.plan_margin) ---------------
+    def _run(self, lo: NDArray, hi: NDArray, plan: NDArray, brake_from: int):
+        """The kernel's margin and the actions it applied (``brake_from``: braking from there)."""
+        centre, radius = self.box.centre_radius(lo, hi)
+        out = np.empty((self.horizon, self.n_agents, 2))
+        worst = plan_margin(centre, radius, np.ascontiguousarray(plan, dtype=np.float64),
+                            brake_from, *self._kernel_args, out)  # fmt: skip
+        return float(worst), out
 
-    def braking(self, lo: NDArray, hi: NDArray, first: NDArray) -> NDArray[np.float64]:
-        """The plan that applies ``first`` (in U) and then brakes, ``(H, N, 2)``."""
-        centre, _ = self.box.centre_radius(lo, hi)
-        if not np.isfinite(centre).all():
-            return np.broadcast_to(first, (self.horizon, *first.shape)).copy()
-        plan = np.empty((self.horizon, *first.shape))
+    def braking(
+        self, lo: NDArray, hi: NDArray, first: NDArray
+    ) -> tuple[NDArray[np.float64], float]:
+        """The plan that applies ``first`` (in U) and then brakes, ``(H, N, 2)``, and its
+        :meth:`margin`: each later action brings each agent's next velocity closest to 0 (least
+        squares), clipped to U (0 for single integrators)."""
+        plan = np.zeros((self.horizon, self.n_agents, 2))
         plan[0] = first
-        centre = self.system.step(centre, first, clipped=True)
-        for k in range(1, self.horizon):
-            plan[k] = self.brake(centre)
-            centre = self.system.step(centre, plan[k], clipped=True)
-        return plan
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            return plan, -np.inf
+        worst, plan = self._run(lo, hi, plan, 1)
+        return plan, worst
 
     def shift(self, plan: NDArray) -> NDArray[np.float64]:
         """The rest of ``plan`` after its first action, then the zero control: a plan from the
@@ -251,32 +252,19 @@ class StoppingPlanner:
     def margin(self, lo: NDArray, hi: NDArray, plan: NDArray) -> float:
         """The plan's worst margin: over its ``H`` steps and :data:`REST_STEPS` zero-control steps
         after it, the smallest distance by which a pair's relative-position box (interval
-        arithmetic from the box ``[lo, hi]``) misses its collision set; ``-inf`` when the agents
-        are not at rest at the end (a position moving more than :data:`STOP_TOL` a step), the
-        box is unbounded, or the plan leaves U. Positive: no collision along the plan, nor at
-        rest after it, for every true state in the box."""
+        arithmetic from the box ``[lo, hi]``, padded per step) misses its collision set; ``-inf``
+        when the agents are not at rest at the end (a position moving more than
+        :data:`STOP_TOL` a step), the box is unbounded, or the plan leaves U. Positive: no
+        collision along the plan, nor at rest after it, for every true state in the box."""
         sys_ = self.system
         if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
             return -np.inf
         plan = np.asarray(plan, dtype=np.float64)
-        if np.any(plan < sys_.u_low) or np.any(plan > sys_.u_high) or not np.isfinite(plan).all():
+        if plan.shape != (self.horizon, self.n_agents, 2) or not np.isfinite(plan).all():
             return -np.inf
-        centre, radius = self.box.centre_radius(lo, hi)
-        worst, rest = np.inf, None
-        for k in range(self.horizon + REST_STEPS):
-            u = plan[k] if k < self.horizon else self.zero
-            centre = sys_.step(centre, u, clipped=True)
-            radius = np.einsum("nij,nj->ni", self.box.abs_a, radius) + self.box.pad
-            rel = centre[self.pj, POSITION] - centre[self.pi, POSITION]
-            rad = radius[self.pi, POSITION] + radius[self.pj, POSITION]
-            m = np.max(rel @ self.normals.T - (self.support + rad @ self.abs_normals.T), axis=1)
-            worst = min(worst, float(m.min()))
-            if k >= self.horizon - 1:
-                pos = centre[:, POSITION]
-                if rest is not None and np.any(np.abs(pos - rest) > STOP_TOL):
-                    return -np.inf
-                rest = pos
-        return worst
+        if np.any(plan < sys_.u_low) or np.any(plan > sys_.u_high):
+            return -np.inf
+        return self._run(lo, hi, plan, -1)[0]
 
     # -- the MILP: a plan whose first action is closest to a target ---------------------------
     def solve(self, lo: NDArray, hi: NDArray, target: NDArray) -> NDArray[np.float64] | None:
@@ -388,15 +376,12 @@ class StoppingPlanner:
             return None
         x = np.asarray(h.getSolution().col_value, dtype=np.float64)[:n_u]
         plan = np.clip(x.reshape(H, n, 2), sys_.u_low, sys_.u_high)
-        return self._polish(centre, plan)
+        return self._polish(lo, hi, plan)
 
-    def _polish(self, centre: NDArray, plan: NDArray) -> NDArray[np.float64]:
+    def _polish(self, lo: NDArray, hi: NDArray, plan: NDArray) -> NDArray[np.float64]:
         """Replace the plan's last action by the braking law where that brings the agents to rest
         exactly (the MILP's rest equations hold only to its tolerances)."""
-        x = centre
-        for k in range(self.horizon - 1):
-            x = self.system.step(x, plan[k], clipped=True)
-        last = self.brake(x)
+        last = self._run(lo, hi, plan, self.horizon - 1)[1][-1]
         close = np.all(np.abs(last - plan[-1]) <= 1e-5, axis=1)
         plan = plan.copy()
         plan[-1][close] = last[close]

@@ -349,7 +349,7 @@ class ShieldWrapper(BaseParallelWrapper):
             obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._known_in_domain = next_in_domain and self.track_domain
         if self._planner is not None:
-            self._planner.box.update(self._system.clip_control(applied), self._base.measurement)
+            self._planner.box.update(applied, self._base.measurement)  # in U: shield mode
         t = self._totals
         t["steps"] += 1
         if switched is not self._no_switch and switched.any():
@@ -665,8 +665,8 @@ class ShieldWrapper(BaseParallelWrapper):
         planner = self._planner
         proposed = self._system.clip_control(proposed)
         lo, hi = planner.box.lo, planner.box.hi
-        candidate = planner.braking(lo, hi, u)
-        if planner.margin(lo, hi, candidate) > PLAN_MARGIN:
+        candidate, margin = planner.braking(lo, hi, u)
+        if margin > PLAN_MARGIN:
             self._plan = candidate
             return u, switched, event if event is None else "stopping_plan"
         plan = planner.solve(lo, hi, proposed)

@@ -11,7 +11,7 @@ import pytest
 
 import rebar_env
 from rebar_env.system import POSITION
-from shield.runtime.plan import PLAN_MARGIN, StateBox, StoppingPlanner
+from shield.runtime.plan import PLAN_MARGIN, REST_STEPS, STOP_TOL, StateBox, StoppingPlanner
 from shield.runtime.wrapper import ShieldWrapper
 from tests.shield.helpers import box_certificate
 from training.episodes import episode_seeds, run_episodes
@@ -77,7 +77,7 @@ def test_a_plan_the_check_calls_safe_is_safe_for_every_sampled_true_state():
             continue
         lo, hi = y - system.eps, y + system.eps
         target = rng.uniform(-1.0, 1.0, (3, 2))
-        for plan in (planner.solve(lo, hi, target), planner.braking(lo, hi, target)):
+        for plan in (planner.solve(lo, hi, target), planner.braking(lo, hi, target)[0]):
             if plan is None or not planner.margin(lo, hi, plan) > 0:
                 continue
             checked += 1
@@ -98,8 +98,8 @@ def test_the_milp_finds_a_plan_where_braking_collides():
     y = np.array([[0.0, 0.0, 1.0, 0.0], [1.5, 0.0, -1.0, 0.0]])
     lo, hi = y - system.eps, y + system.eps
     ahead = np.array([[1.0, 0.0], [-1.0, 0.0]])  # the learner: full speed ahead
-    assert planner.margin(lo, hi, planner.braking(lo, hi, ahead)) < 0
-    assert planner.margin(lo, hi, planner.braking(lo, hi, -ahead)) < 0  # braking hard too
+    assert planner.braking(lo, hi, ahead)[1] < 0
+    assert planner.braking(lo, hi, -ahead)[1] < 0  # braking hard too
     plan = planner.solve(lo, hi, ahead)
     assert plan is not None
     assert planner.margin(lo, hi, plan) > PLAN_MARGIN
@@ -135,6 +135,63 @@ def test_a_plan_carries_over_to_the_next_estimate():
             before = after
         carried += 1
     assert carried >= 15
+
+
+def reference_margin(planner: StoppingPlanner, lo, hi, plan, brake_from: int = -1):
+    """The plan check in plain numpy, step by step (the compiled kernel must agree): the margin
+    and the actions applied (braking by least squares from ``brake_from`` on)."""
+    sys_ = planner.system
+    centre = 0.5 * (lo + hi)
+    radius = np.maximum(hi - centre, centre - lo)
+    radius = np.where(radius > 0, radius + planner.box.pad, 0.0)
+    worst, rest, applied = np.inf, None, []
+    for k in range(planner.horizon + REST_STEPS):
+        if k >= planner.horizon:
+            u = np.zeros((planner.n_agents, 2))
+        elif 0 <= brake_from <= k:
+            drift = np.einsum("nij,nj->ni", sys_.A[:, 2:4], centre) + sys_.c[:, 2:4]
+            u = np.stack([np.linalg.lstsq(sys_.B[a, 2:4], -drift[a], rcond=None)[0]
+                          for a in range(planner.n_agents)])  # fmt: skip
+            u = sys_.clip_control(u)
+        else:
+            u = plan[k]
+        if k < planner.horizon:
+            applied.append(u)
+        centre = sys_.step(centre, u, clipped=True)
+        radius = np.einsum("nij,nj->ni", np.abs(sys_.A), radius) + planner.box.pad
+        rel = centre[planner.pj, POSITION] - centre[planner.pi, POSITION]
+        rad = radius[planner.pi, POSITION] + radius[planner.pj, POSITION]
+        g = planner.normals
+        m = np.max(rel @ g.T - planner.support - rad @ np.abs(g).T, axis=1)
+        worst = min(worst, float(m.min()))
+        if k >= planner.horizon - 1:
+            pos = centre[:, POSITION]
+            if rest is not None and np.any(np.abs(pos - rest) > STOP_TOL):
+                return -np.inf, np.stack(applied)
+            rest = pos
+    return worst, np.stack(applied)
+
+
+@pytest.mark.parametrize("name", ["circle-swap", "rvo-pair-si"])
+def test_the_compiled_check_is_the_numpy_check(name):
+    """The kernel's margins and braking actions equal a step-by-step numpy version (1e-12)."""
+    system = rebar_env.make_scenario(name).system
+    planner = StoppingPlanner(system, horizon=4)
+    rng = np.random.default_rng(4)
+    n = system.n_agents
+    for _ in range(30):
+        y = _crowded(rng, n) + (5.0 if name == "rvo-pair-si" else 0.0) * np.array([1, 1, 0, 0])
+        lo, hi = y - system.eps, y + system.eps
+        plan = rng.uniform(system.u_low, system.u_high, (4, n, 2))
+        plan[-1] = 0.0
+        want, _ = reference_margin(planner, lo, hi, plan)
+        got = planner.margin(lo, hi, plan)
+        assert got == pytest.approx(want, abs=1e-12) or want == got == -np.inf
+        braked, braked_margin = planner.braking(lo, hi, plan[0])
+        want_m, want_plan = reference_margin(planner, lo, hi, braked, brake_from=1)
+        np.testing.assert_allclose(braked, want_plan, atol=1e-12)
+        assert braked_margin == pytest.approx(want_m, abs=1e-12)
+        assert planner.margin(lo, hi, braked) == pytest.approx(want_m, abs=1e-12)
 
 
 def test_available_only_where_rest_is_certain():
