@@ -51,10 +51,13 @@ certified ones; the wrapper checks their hashes):
       *stopping plan*: a sequence of joint actions after which every agent is at rest, such that
       no pair can collide along it nor at rest, for every true state in a set-membership
       estimate of the state (the previous estimate pushed through the dynamics, intersected
-      with the measurement's noise box). The decision above is tested first; the step is
-      ``"stopping_plan"`` when that decision was not a guarded one (the plan's guarantee
-      replaces the weaker ones above) or when the plan changed it (then the applied action is
-      the first of the plan closest to the proposal, or the rest of the last step's plan).
+      with the measurement's noise box). A guarded step stays one when its action passes; where
+      the decision above overrode the proposal or could not vouch for it, the proposal itself is
+      applied if applying it and then braking is a safe stopping plan; else that decision if it
+      passes; else the first action of the plan closest to the proposal (a small MILP), or the
+      rest of the last step's plan. Those steps are ``"stopping_plan"`` (the plan's guarantee
+      replaces the weaker ones above). A learner is therefore overridden only where its own
+      action, followed by braking, could end in a collision.
       **Once a step has a plan, every later step has one, and no pair collides** (the rest of a
       plan is a plan from the next estimate); guarded steps keep their own guarantee too. It
       needs the noise to leave the rest velocity known (positions-only noise, or single
@@ -153,10 +156,10 @@ class ShieldWrapper(BaseParallelWrapper):
         default): the RBPOA test alone, decided in microseconds.
     :param stopping_plan: apply only actions after which every agent can still come to rest
         without a collision, for every true state in a set-membership estimate of the state
-        (:mod:`shield.runtime.plan`): the decision above is kept when it passes that test, and
-        otherwise replaced by the first action of a stopping plan closest to the proposal (a
-        small MILP), or of the last step's plan. From a start that has a plan, no pair collides
-        (module docstring, ``"stopping_plan"``). Off by default.
+        (:mod:`shield.runtime.plan`): the proposal whenever its own braking plan is safe, else
+        the certificate's decision when it passes, else the first action of the stopping plan
+        closest to the proposal (a small MILP) or of the last step's plan. From a start that has
+        a plan, no pair collides (module docstring, ``"stopping_plan"``). Off by default.
     :param plan_horizon: the actions of a stopping plan (``stopping_plan``).
     :raises ValueError: the certificate's system, measurement model or policy hashes do not match.
     """
@@ -654,10 +657,11 @@ class ShieldWrapper(BaseParallelWrapper):
     ) -> tuple[NDArray, NDArray[np.bool_], str | None]:
         """The stopping-plan test of the decision ``u`` (``stopping_plan``, module docstring).
 
-        ``u`` is kept when applying it and then braking is a safe stopping plan from the
-        estimate; otherwise the plan of the MILP closest to the proposal is used, or the rest of
-        the last step's plan; the first action of the plan is applied. With no plan at all, ``u``
-        stays (and so does its event).
+        Where the decision overrode the proposal (or was not a guarded step), the proposal is
+        applied when applying it and then braking is a safe stopping plan from the estimate.
+        Otherwise ``u`` is kept when its braking plan is safe; otherwise the plan of the MILP
+        closest to the proposal is used, or the rest of the last step's plan; the first action
+        of the plan is applied. With no plan at all, ``u`` stays (and so does its event).
 
         :return: the applied actions, the switched agents, the event (``"stopping_plan"`` when a
             plan decides a step the certificate's guarded path did not).
@@ -665,6 +669,13 @@ class ShieldWrapper(BaseParallelWrapper):
         planner = self._planner
         proposed = self._system.clip_control(proposed)
         lo, hi = planner.box.lo, planner.box.hi
+        if event is not None or (switched is not self._no_switch and switched.any()):
+            # the decision overrode the proposal or could not vouch for it: the proposal itself
+            # is applied when its own stopping plan is safe
+            candidate, margin = planner.braking(lo, hi, proposed)
+            if margin > PLAN_MARGIN:
+                self._plan = candidate
+                return proposed, self._no_switch, "stopping_plan"
         candidate, margin = planner.braking(lo, hi, u)
         if margin > PLAN_MARGIN:
             self._plan = candidate

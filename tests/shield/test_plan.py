@@ -229,3 +229,28 @@ def test_the_shield_with_plans_stops_a_greedy_learner_colliding(tmp_path, n_agen
         collided += hit
     assert collided == 0
     assert planless == 0
+
+
+def test_a_proposal_with_a_safe_stopping_plan_is_never_overridden(tmp_path):
+    """With stopping plans, the shield overrides a proposal only when applying it and then braking
+    is not a safe stopping plan from the estimate (checked at every step of random learners), and
+    no step collides."""
+    cert = box_certificate(tmp_path, 3, radius=1.2)
+    env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3, max_steps=40), cert,
+                        mode="shield", stopping_plan=True)  # fmt: skip
+    planner = env._planner
+    rng = np.random.default_rng(6)
+    overridden = 0
+    for episode in range(6):
+        env.reset(seed=episode)
+        while env.agents:
+            u = rng.uniform(-1.0, 1.0, (3, 2))
+            lo, hi = planner.box.lo.copy(), planner.box.hi.copy()
+            _, own = planner.braking(lo, hi, u)
+            _, _, _, _, infos = env.step(dict(zip(env.possible_agents, u, strict=True)))
+            intervened = any(infos[a]["shield"]["shield_intervened"] for a in env.possible_agents)
+            overridden += intervened
+            if own > PLAN_MARGIN:
+                assert not intervened
+            assert not env.unwrapped.pair_collisions.any()
+    assert overridden > 10  # the test saw overrides
