@@ -152,11 +152,11 @@ def test_mismatched_system_measurement_and_policies_are_refused(cert_path):
         ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), cert_path, horizon=2)
 
 
-@pytest.mark.parametrize("mode", ["flag", "shield"])
-def test_wrapper_passes_parallel_api_test(cert_path, mode):
-    parallel_api_test(
-        ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), cert_path, mode), num_cycles=100
-    )
+@pytest.mark.parametrize("mode, plan", [("flag", False), ("shield", False), ("shield", True)])
+def test_wrapper_passes_parallel_api_test(cert_path, mode, plan):
+    env = ShieldWrapper(rebar_env.parallel_env("rvo-pair-si"), cert_path, mode,
+                        stopping_plan=plan)  # fmt: skip
+    parallel_api_test(env, num_cycles=100)
 
 
 def test_rendering_draws_the_rbpoa_overlay(cert_path):
