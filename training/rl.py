@@ -266,6 +266,7 @@ def train_rl_shielded(
     mode: str = "shield",
     intervention_penalty: float = 0.0,
     horizon: int | None = None,
+    stopping_plan: bool = False,
     log_formats: Sequence[str] | None = None,
     callback: Any = None,
 ) -> tuple[Any, PolicySet, dict[str, Any]]:
@@ -285,6 +286,7 @@ def train_rl_shielded(
     :param mode: ``"shield"`` (override, default) or ``"flag"`` (report only).
     :param intervention_penalty: subtracted from an overridden agent's reward.
     :param horizon: steps ahead to certify.
+    :param stopping_plan: the shield's stopping plans too (``ShieldWrapper(stopping_plan=...)``).
     :param log_formats: SB3 logger formats (default ``["csv"]`` when ``out_dir`` is given;
         without ``out_dir`` only ``"stdout"``, as file formats need a folder).
     :param callback: the statistics callback (default: a new :class:`ShieldStatsCallback`).
@@ -315,6 +317,7 @@ def train_rl_shielded(
             intervention_penalty=intervention_penalty,
             horizon=horizon,
             backup=backup,
+            stopping_plan=stopping_plan,
         )
     )
     model = make_ppo(scenario, config)

@@ -318,3 +318,28 @@ def test_train_rl_with_shield_logs_shield_keys(cert_path, tmp_path):
     assert sh["env_steps"] == 512 // 2 and sh["buffer_action"] == "proposed"
     assert sh["intervention_rate"] > 0  # an untrained PPO gets overridden
     assert (tmp_path / "ppo" / "agent_0.npz").is_file() and policies.n_agents == 2
+
+
+def test_train_rl_with_stopping_plans(cert_path, tmp_path):
+    """PPO with the shield's stopping plans in the loop: the plans decide steps, nothing
+    collides during training, and ``rebar train-rl --stopping-plan`` reaches the wrapper."""
+    from training.rl import RLConfig
+
+    scenario = rebar_env.make_scenario(SCENARIO)
+    config = RLConfig(
+        total_timesteps=256, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, progress=False
+    )
+    _, _, summary = train_rl_shielded(scenario, cert_path, config, tmp_path / "ppo",
+                                      stopping_plan=True)  # fmt: skip
+    sh = summary["shield"]
+    assert sh["events"]["stopping_plan"] > 0
+    assert sh["collision_rate"] == 0
+    out = tmp_path / "cli"
+    assert main(["train-rl", "--scenario", SCENARIO, "--shield", str(cert_path),
+                 "--stopping-plan", "--timesteps", "128", "--n-envs", "2", "--n-steps", "64",
+                 "--batch-size", "64", "--eval-episodes", "3", "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    done = json.loads((out / "summary.json").read_text())
+    assert done["shield"]["events"]["stopping_plan"] > 0
+    assert done["evaluation_shielded"]["events"]["stopping_plan"] >= 0
+    assert done["evaluation_shielded"]["collision_rate"] == 0

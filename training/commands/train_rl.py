@@ -60,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="with --shield: subtracted from an agent's reward on steps it was overridden",
     )
+    parser.add_argument(
+        "--stopping-plan",
+        action="store_true",
+        help="with --shield: the shield's stopping plans too (no collision once a step has a "
+        "plan; ShieldWrapper(stopping_plan=True)), in training and in the shielded evaluation",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             init=init,
             mode=args.shield_mode,
             intervention_penalty=args.intervention_penalty,
+            stopping_plan=args.stopping_plan,
         )
     else:
         _, policies, summary = train_rl(scenario, config, out, init=init)
@@ -105,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed + 1,
             certificate=cert,
             mode="shield",
+            stopping_plan=args.stopping_plan,
             progress=args.progress,
         )
     if args.eval_episodes > 0:
