@@ -244,6 +244,15 @@ class StoppingPlanner:
         worst, plan = self._run(lo, hi, plan, 1)
         return plan, worst
 
+    def stays_in_domain(self, lo: NDArray, hi: NDArray, u: NDArray) -> bool:
+        """Whether every agent's next-state box (``[lo, hi]`` pushed through ``u``, in U) lies
+        in the domain X."""
+        centre, radius = self.box.centre_radius(lo, hi)
+        nxt = self.system.step(centre, u, clipped=True)
+        r = np.einsum("nij,nj->ni", self.box.abs_a, radius) + self.box.pad
+        sys_ = self.system
+        return bool(np.all(nxt - r >= sys_.x_low) and np.all(nxt + r <= sys_.x_high))
+
     def shift(self, plan: NDArray) -> NDArray[np.float64]:
         """The rest of ``plan`` after its first action, then the zero control: a plan from the
         next estimate (module docstring)."""

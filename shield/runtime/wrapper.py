@@ -53,11 +53,12 @@ certified ones; the wrapper checks their hashes):
       estimate of the state (the previous estimate pushed through the dynamics, intersected
       with the measurement's noise box). A guarded step stays one when its action passes; where
       the decision above overrode the proposal or could not vouch for it, the proposal itself is
-      applied if applying it and then braking is a safe stopping plan; else that decision if it
+      applied if applying it and then braking is a safe stopping plan and it keeps every agent's
+      next-state box in X (the certificate's domain); else that decision if it
       passes; else the first action of the plan closest to the proposal (a small MILP), or the
       rest of the last step's plan. Those steps are ``"stopping_plan"`` (the plan's guarantee
       replaces the weaker ones above). A learner is therefore overridden only where its own
-      action, followed by braking, could end in a collision.
+      action, followed by braking, could end in a collision, or would leave X.
       **Once a step has a plan, every later step has one, and no pair collides** (the rest of a
       plan is a plan from the next estimate); guarded steps keep their own guarantee too. It
       needs the noise to leave the rest velocity known (positions-only noise, or single
@@ -156,7 +157,8 @@ class ShieldWrapper(BaseParallelWrapper):
         default): the RBPOA test alone, decided in microseconds.
     :param stopping_plan: apply only actions after which every agent can still come to rest
         without a collision, for every true state in a set-membership estimate of the state
-        (:mod:`shield.runtime.plan`): the proposal whenever its own braking plan is safe, else
+        (:mod:`shield.runtime.plan`): the proposal whenever its own braking plan is safe and it
+        keeps every agent in X, else
         the certificate's decision when it passes, else the first action of the stopping plan
         closest to the proposal (a small MILP) or of the last step's plan. From a start that has
         a plan, no pair collides (module docstring, ``"stopping_plan"``). Off by default.
@@ -658,7 +660,8 @@ class ShieldWrapper(BaseParallelWrapper):
         """The stopping-plan test of the decision ``u`` (``stopping_plan``, module docstring).
 
         Where the decision overrode the proposal (or was not a guarded step), the proposal is
-        applied when applying it and then braking is a safe stopping plan from the estimate.
+        applied when applying it and then braking is a safe stopping plan from the estimate and
+        every agent's next-state box stays in X.
         Otherwise ``u`` is kept when its braking plan is safe; otherwise the plan of the MILP
         closest to the proposal is used, or the rest of the last step's plan; the first action
         of the plan is applied. With no plan at all, ``u`` stays (and so does its event).
@@ -671,9 +674,10 @@ class ShieldWrapper(BaseParallelWrapper):
         lo, hi = planner.box.lo, planner.box.hi
         if event is not None or (switched is not self._no_switch and switched.any()):
             # the decision overrode the proposal or could not vouch for it: the proposal itself
-            # is applied when its own stopping plan is safe
+            # is applied when its own stopping plan is safe and it keeps every agent in X (the
+            # certificate's domain, which the decision keeps the agents in)
             candidate, margin = planner.braking(lo, hi, proposed)
-            if margin > PLAN_MARGIN:
+            if margin > PLAN_MARGIN and planner.stays_in_domain(lo, hi, proposed):
                 self._plan = candidate
                 return proposed, self._no_switch, "stopping_plan"
         candidate, margin = planner.braking(lo, hi, u)

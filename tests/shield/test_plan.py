@@ -233,8 +233,8 @@ def test_the_shield_with_plans_stops_a_greedy_learner_colliding(tmp_path, n_agen
 
 def test_a_proposal_with_a_safe_stopping_plan_is_never_overridden(tmp_path):
     """With stopping plans, the shield overrides a proposal only when applying it and then braking
-    is not a safe stopping plan from the estimate (checked at every step of random learners), and
-    no step collides."""
+    is not a safe stopping plan from the estimate or it would take an agent out of X (checked at
+    every step of random learners), and no step collides."""
     cert = box_certificate(tmp_path, 3, radius=1.2)
     env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3, max_steps=40), cert,
                         mode="shield", stopping_plan=True)  # fmt: skip
@@ -247,10 +247,31 @@ def test_a_proposal_with_a_safe_stopping_plan_is_never_overridden(tmp_path):
             u = rng.uniform(-1.0, 1.0, (3, 2))
             lo, hi = planner.box.lo.copy(), planner.box.hi.copy()
             _, own = planner.braking(lo, hi, u)
+            in_x = planner.stays_in_domain(lo, hi, u)
             _, _, _, _, infos = env.step(dict(zip(env.possible_agents, u, strict=True)))
             intervened = any(infos[a]["shield"]["shield_intervened"] for a in env.possible_agents)
             overridden += intervened
-            if own > PLAN_MARGIN:
+            if own > PLAN_MARGIN and in_x:
                 assert not intervened
             assert not env.unwrapped.pair_collisions.any()
     assert overridden > 10  # the test saw overrides
+
+
+def test_a_proposal_that_leaves_x_is_still_refused(tmp_path):
+    """An agent at the wall of X driving out of it, far from the others: its braking plan is
+    safe, but the shield with stopping plans still keeps it in X (as the certificate's decision
+    does), and the agent does not leave."""
+    cert = box_certificate(tmp_path, 3, radius=1.2)
+    env = ShieldWrapper(rebar_env.parallel_env("circle-swap", n_agents=3), cert, mode="shield",
+                        stopping_plan=True)  # fmt: skip
+    system = env.unwrapped.system
+    x0 = np.array([[system.x_high[0, 0] - 0.6, 0.0, 0.9, 0.0],
+                   [-3.0, 3.0, 0.0, 0.0], [-3.0, -3.0, 0.0, 0.0]])  # fmt: skip
+    env.reset(seed=0, options={"initial_state": x0})
+    lo, hi = env._planner.box.lo.copy(), env._planner.box.hi.copy()
+    out = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    assert env._planner.braking(lo, hi, out)[1] > PLAN_MARGIN  # safe, but leaves X
+    assert not env._planner.stays_in_domain(lo, hi, out)
+    _, _, _, _, infos = env.step(dict(zip(env.possible_agents, out, strict=True)))
+    assert infos["agent_0"]["shield"]["shield_intervened"]
+    assert system.in_domain(env.unwrapped.true_state).all()
