@@ -174,6 +174,22 @@ def centre_radius(lo, hi, pad):
 
 
 @njit(cache=True, nogil=True)
+def _interval_step(centre, radius, u, A, B, c, abs_a, pad, nxt, rnext):
+    """One step of interval arithmetic: ``nxt = A centre + B u + c`` and ``rnext = |A| radius +
+    pad`` (every agent; ``(N, 4)`` each)."""
+    for a in range(centre.shape[0]):
+        for r in range(4):
+            x = c[a, r]
+            w = pad
+            for s in range(4):
+                x += A[a, r, s] * centre[a, s]
+                w += abs_a[a, r, s] * radius[a, s]
+            x += B[a, r, 0] * u[a, 0] + B[a, r, 1] * u[a, 1]
+            nxt[a, r] = x
+            rnext[a, r] = w
+
+
+@njit(cache=True, nogil=True)
 def plan_margin(
     centre0, radius0, plan, brake_from, A, B, c, abs_a, pad, gain, u_lo, u_hi,
     zero, pi, pj, normals, support, abs_normals, n_rest, stop_tol, out_plan,
@@ -214,16 +230,7 @@ def plan_margin(
                     u[a, q] = plan[k, a, q]
                 if k < n_h:
                     out_plan[k, a, q] = u[a, q]
-        for a in range(n):
-            for r in range(4):
-                x = c[a, r]
-                w = pad
-                for s in range(4):
-                    x += A[a, r, s] * centre[a, s]
-                    w += abs_a[a, r, s] * radius[a, s]
-                x += B[a, r, 0] * u[a, 0] + B[a, r, 1] * u[a, 1]
-                nxt[a, r] = x
-                rnext[a, r] = w
+        _interval_step(centre, radius, u, A, B, c, abs_a, pad, nxt, rnext)
         centre[:, :] = nxt
         radius[:, :] = rnext
         for p in range(pi.shape[0]):
@@ -268,16 +275,13 @@ def box_update(lo, hi, u, meas, A, B, c, abs_a, pad, eps, x_low, x_high):
     p_hi = np.full((n, 4), np.inf)
     if finite:
         centre, radius = centre_radius(lo, hi, pad)
+        nxt = np.empty((n, 4))
+        width = np.empty((n, 4))
+        _interval_step(centre, radius, u, A, B, c, abs_a, pad, nxt, width)
         for a in range(n):
             for r in range(4):
-                x = c[a, r]
-                w = pad
-                for s in range(4):
-                    x += A[a, r, s] * centre[a, s]
-                    w += abs_a[a, r, s] * radius[a, s]
-                x += B[a, r, 0] * u[a, 0] + B[a, r, 1] * u[a, 1]
-                p_lo[a, r] = x - w
-                p_hi[a, r] = x + w
+                p_lo[a, r] = nxt[a, r] - width[a, r]
+                p_hi[a, r] = nxt[a, r] + width[a, r]
     m_lo = np.full((n, 4), -np.inf)
     m_hi = np.full((n, 4), np.inf)
     for m in range(meas.shape[0]):
