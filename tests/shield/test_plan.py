@@ -26,11 +26,13 @@ def _collides(system, x) -> np.ndarray:
     return system.in_collision(x).any(axis=-1)
 
 
-def test_estimate_contains_the_true_state_inside_and_outside_x():
+@pytest.mark.parametrize("measurement", ["shared", "independent"])
+def test_estimate_contains_the_true_state_inside_and_outside_x(measurement):
     """Over random and runaway episodes (agent 0 accelerating until it leaves X, where the env
     clips its measurement), the box always contains the true state and stays bounded; inside X
-    it is never wider than the measurement's noise box."""
-    env = rebar_env.parallel_env("circle-swap", n_agents=3, max_steps=40)
+    it is never wider than the measurement's noise box (under independent noise it meets every
+    agent's measurement)."""
+    env = rebar_env.parallel_env("circle-swap", n_agents=3, max_steps=40, measurement=measurement)
     system = env.unwrapped.system
     box = StateBox(system)
     rng = np.random.default_rng(0)
