@@ -317,49 +317,52 @@ class StoppingPlanner:
                 rows_lo += [-_INF, target[a, c]]
                 rows_hi += [target[a, c], _INF]
         g = self.normals
-        for k in range(1, H + 1):
-            r = radii[k - 1]
-            for p in range(len(self.pi)):
-                i, j = int(self.pi[p]), int(self.pj[p])
-                # g . (p_j - p_i) as a linear function of the plan: coefficient per column
-                coef: dict[int, NDArray] = {}
-                for l_ in range(k):
-                    for a, sign in ((j, 1.0), (i, -1.0)):
-                        gpos = sign * lin.G[k, l_, a][POSITION]  # (2, 2): position x control
-                        for c in range(2):
-                            key = col(l_, a, c)
-                            coef[key] = coef.get(key, 0.0) + g @ gpos[:, c]  # (F,)
-                rad = r[i, POSITION] + r[j, POSITION]
-                const = g @ (base[k, j, POSITION] - base[k, i, POSITION]) - self.support
-                const -= self.abs_normals @ rad
-                low = const.copy()
-                for key, v in coef.items():
-                    low += np.minimum(v * u_lo[key], v * u_hi[key])
-                if np.any(low >= delta):
-                    continue  # one facet separates the pair at this step whatever the plan
-                high = const.copy()
-                for key, v in coef.items():
-                    high += np.maximum(v * u_lo[key], v * u_hi[key])
-                usable = np.nonzero(high >= delta)[0]
-                if not len(usable):
-                    return None  # no plan keeps this pair apart at this step
-                zs = []
-                for f in usable:
-                    z = len(cols_lo)
-                    cols_lo.append(0.0)
-                    cols_hi.append(1.0)
-                    cost.append(0.0)
-                    integer.append(True)
-                    zs.append(z)
-                    big = delta - low[f]
-                    entries = {key: float(v[f]) for key, v in coef.items() if v[f] != 0.0}
-                    entries[z] = -big
-                    rows.append(entries)  # g.c - e >= delta - big (1 - z)
-                    rows_lo.append(delta - const[f] - big)
-                    rows_hi.append(_INF)
-                rows.append(dict.fromkeys(zs, 1.0))
-                rows_lo.append(1.0)
+        # every (step, pair, facet) at once: g . (p_j - p_i) - e = const + sum coef . u, where the
+        # coefficients of agent j's controls are g . G and agent i's -g . G; the risky (step,
+        # pair)s, which no facet separates whatever the plan, get binaries below
+        radius_k = np.stack(radii)[:, :, POSITION]  # (H, N, 2)
+        rel = base[1:, self.pj][..., POSITION] - base[1:, self.pi][..., POSITION]  # (H, P, 2)
+        rad = radius_k[:, self.pi] + radius_k[:, self.pj]
+        const_all = rel @ g.T - self.support - rad @ self.abs_normals.T  # (H, P, F)
+        gG = np.einsum("fd,klndc->klnfc", g, lin.G[1:, :, :, POSITION, :])  # (H, H, N, F, 2)
+        ulo_a = np.broadcast_to(sys_.u_low, (n, 2))[None, None, :, None, :]
+        uhi_a = np.broadcast_to(sys_.u_high, (n, 2))[None, None, :, None, :]
+        g_lo, g_hi = np.minimum(gG * ulo_a, gG * uhi_a), np.maximum(gG * ulo_a, gG * uhi_a)
+        # min / max over U of each agent's share, summed over the plan's steps: (H, N, F)
+        share_min, share_max = g_lo.sum(axis=(1, 4)), g_hi.sum(axis=(1, 4))
+        # agent i enters with the opposite sign: min of -x is -max of x
+        low_all = const_all + share_min[:, self.pj] - share_max[:, self.pi]
+        high_all = const_all + share_max[:, self.pj] - share_min[:, self.pi]
+        risky = ~np.any(low_all >= delta, axis=2)  # (H, P)
+        if np.any(risky & ~np.any(high_all >= delta, axis=2)):
+            return None  # no plan keeps some pair apart at some step
+        for k0, p in zip(*np.nonzero(risky), strict=True):
+            k = int(k0) + 1
+            i, j = int(self.pi[p]), int(self.pj[p])
+            const, low = const_all[k0, p], low_all[k0, p]
+            coef = {}
+            for l_ in range(k):
+                for c in range(2):
+                    coef[col(l_, j, c)] = gG[k0, l_, j, :, c]
+                    coef[col(l_, i, c)] = -gG[k0, l_, i, :, c]
+            usable = np.nonzero(high_all[k0, p] >= delta)[0]
+            zs = []
+            for f in usable:
+                z = len(cols_lo)
+                cols_lo.append(0.0)
+                cols_hi.append(1.0)
+                cost.append(0.0)
+                integer.append(True)
+                zs.append(z)
+                big = delta - low[f]
+                entries = {key: float(v[f]) for key, v in coef.items() if v[f] != 0.0}
+                entries[z] = -big
+                rows.append(entries)  # g.c - e >= delta - big (1 - z)
+                rows_lo.append(delta - const[f] - big)
                 rows_hi.append(_INF)
+            rows.append(dict.fromkeys(zs, 1.0))
+            rows_lo.append(1.0)
+            rows_hi.append(_INF)
         for a, (Q, q) in enumerate(self.rest_rows):  # Q x_H + q = 0
             for row, rhs in zip(Q, q, strict=True):
                 entries: dict[int, float] = {}
