@@ -33,6 +33,7 @@ __all__ = [
     "audit_witnesses",
     "falsify_empty",
     "is_member",
+    "measurement_near",
     "step_target",
     "witness_value",
 ]
@@ -93,6 +94,31 @@ class Witness:
 def witness_value(direction: NDArray[np.float64], state: NDArray[np.float64], i: int, j: int):
     """``direction . (p_j - p_i)`` at ``state`` ``(N, nx)``."""
     return float(np.asarray(direction, dtype=np.float64) @ (state[j, :2] - state[i, :2]))
+
+
+def measurement_near(
+    system: MultiAgentSystem, state: NDArray[np.float64], y: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``y`` put into X and into the ``eps`` box of ``state`` (a state of X, ``(N, nx)``) as
+    :func:`is_member` tests it: ``|y - state| <= eps`` computed in floating point.
+
+    Clipping to ``[state - eps, state + eps]`` is not enough: ``state - eps`` is rounded, and
+    ``y - state`` of the clipped value can exceed ``eps`` by an ulp (on ``vector-field-10``, X =
+    [-10, 10] and ``eps = 0.5``: positions in (-8, -7.5), where ``state - eps`` crosses -8; the
+    MILPs' minima put many measurements at that end of their box). Each component still outside
+    is moved towards ``state`` one ulp at a time (a few ulps at most; ``y`` stays in X because
+    ``state`` is), so the recorded measurement is within a few ulps of the clipped one and is
+    what the policies are checked with.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    eps = np.broadcast_to(system.eps, s.shape)
+    y = np.clip(np.clip(y, s - eps, s + eps), system.x_low, system.x_high)
+    for _ in range(64):  # rounded subtraction is monotone: |y - s| shrinks with each ulp
+        out = np.abs(y - s) > eps
+        if not np.any(out):
+            break
+        y = np.where(out, np.nextafter(y, s), y)
+    return y
 
 
 def is_member(

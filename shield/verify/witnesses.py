@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
-from shield.certificate.witness import Witness, is_member, witness_value
+from shield.certificate.witness import Witness, is_member, measurement_near, witness_value
 from shield.network import ReLUNetwork
 from shield.verify.milp import LayerBounds, PairModel
 from shield.verify.pieces import PieceSearch
@@ -36,14 +36,11 @@ def from_model_point(
     model: PairModel, x: NDArray[np.float64], direction: NDArray[np.float64]
 ) -> Witness:
     """The witness candidate of a model point: the true state put into X, each measurement into
-    its ``eps`` box and X (the model's radius is wider by the float32 slack)."""
+    its ``eps`` box and X (the model's radius is wider by the float32 slack;
+    :func:`~shield.certificate.witness.measurement_near`)."""
     system, n = model.system, model.system.n_agents
     s = np.clip(x[model.s].reshape(n, -1), system.x_low, system.x_high)
-    ys = tuple(
-        np.clip(np.clip(x[y].reshape(n, -1), s - system.eps, s + system.eps),
-                system.x_low, system.x_high)
-        for y in model.y
-    )  # fmt: skip
+    ys = tuple(measurement_near(system, s, x[y].reshape(n, -1)) for y in model.y)
     return Witness(s, ys, witness_value(direction, s, model.i, model.j))
 
 
@@ -108,7 +105,7 @@ def member_witness(
     policy's), checked; ``None`` if there is none or it is not a member."""
     if state is None or error is None:
         return None
-    y = system.clip_state(state + error)
+    y = measurement_near(system, state, system.clip_state(state + error))
     n_meas = 1 if system.measurement == "shared" else 2
     w = Witness(state, (y,) * n_meas, witness_value(direction, state, i, j))
     return w if is_member(system, networks, (i, j), w, target) else None

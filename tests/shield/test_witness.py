@@ -10,10 +10,20 @@ import numpy as np
 import pytest
 
 import rebar_env
-from shield.certificate import Certificate, load_certificate, load_policies
+from rebar_env.scenarios import make_scenario
+from shield.certificate import Certificate, is_member, load_certificate, load_policies
 from shield.runtime.wrapper import ShieldWrapper
+from shield.verify.milp import PairModel
+from shield.verify.pair_bounds import interval_pair_bounds
+from shield.verify.uncertainty import full_region, noise_radius
+from shield.verify.witnesses import from_model_point, member_witness
 
 from .conftest import reference_case, reference_result
+from .test_search import _small_nets
+
+# Positions of X = [-10, 10] whose noise box's lower end rounds outside the box: clipping the
+# measurement to ``s - eps`` gives ``|y - s| > eps`` by an ulp (``s - 0.5`` crosses -8).
+_ROUNDS_OUT = (-7.561955573293875, -7.5114280353130125, -7.525894900810459, -7.765043693939115)
 
 
 def test_reference_witnesses_are_members_close_to_the_exact_minima(reference):
@@ -62,3 +72,33 @@ def test_forged_witnesses_and_offsets_are_refused(si_certificate, tmp_path):
     w["measurements"][0][1][0] = w["state"][1][0] + 0.6  # eps is 0.5
     with pytest.raises(ValueError, match="not a member"):
         load_policies(Certificate.from_dict(noisy, source=si_certificate))
+
+
+def test_witness_measurements_at_the_noise_bound_are_members():
+    """A model point whose measurement sits at the model's noise bound below the true state (the
+    float32-widened radius, where the MILPs' minima put it) becomes a witness whose measurement
+    passes the member check's own ``|y - s| <= eps``, at positions where clipping to ``s - eps``
+    rounds outside; so does a cell member with its error at ``-eps``. (Clipped to ``s - eps``
+    alone, such candidates were refused: directions of ``vector-field-10`` had no witness or a
+    worse one, docs/benchmarks.md.)"""
+    system = make_scenario("vector-field-10").system
+    nets = _small_nets(np.random.default_rng(0), system.joint_state_dim, n=system.n_agents)
+    target = (system.collision.H, system.collision.d)
+    region = full_region(system, 0, 1, target)
+    model = PairModel(system, nets, 0, 1, target, interval_pair_bounds(system, nets, 0, 1, region),
+                      region=region)  # fmt: skip
+    s = np.zeros((system.n_agents, system.state_dim))
+    s[:, :2] = np.resize(_ROUNDS_OUT, (system.n_agents, 2))
+    eps = system.eps
+    assert np.any(np.abs(np.clip(s - 1.0, s - eps, s + eps) - s) > eps)  # the premise
+    x = np.zeros(model.n_col)
+    x[model.s] = s.reshape(-1)
+    x[model.y[0]] = s.reshape(-1) - noise_radius(system)
+    anywhere = (np.zeros((0, 2)), np.zeros(0))  # every next state is in this target
+    c = np.array([1.0, 0.0])
+    w = from_model_point(model, x, c)
+    assert np.all(np.abs(w.measurements[0] - w.state) <= eps)
+    assert np.max(np.abs(w.measurements[0] - (s - eps))) <= 1e-14  # moved by ulps only
+    assert is_member(system, nets, (0, 1), w, anywhere)
+    m = member_witness(system, nets, 0, 1, c, s, -np.broadcast_to(eps, s.shape), anywhere)
+    assert m is not None and is_member(system, nets, (0, 1), m, anywhere)
