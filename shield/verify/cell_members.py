@@ -136,14 +136,15 @@ def member_pieces(
     """The linear pieces of the pair's exact model (interval bounds, no next-state rows), with
     one measurement for both policies as :class:`Members` steps them (a member of that is a
     member for independent measurements too), and the target shrunk by ``1e-5`` so that its
-    points survive the check with the real policies (``None``: no state of X reaches it)."""
+    points survive the check with the real policies, with each measurement in the true ``eps``
+    box (``None``: no state of X reaches it)."""
     shared = replace(system, measurement="shared")
     region = full_region(shared, i, j, target)
     if region is None:
         return None
     bounds = interval_pair_bounds(shared, networks, i, j, region)
     model = PairModel(shared, networks, i, j, target, bounds, region=region)
-    return PieceSearch(model, target_margin=1e-5)
+    return PieceSearch(model, target_margin=1e-5, true_noise=True)
 
 
 def sample_nodes(

@@ -222,10 +222,11 @@ class PairModel:
         self.s = b.cols(s_lo, s_hi)
         n_meas = 1 if system.measurement == "shared" else 2
         self.y: list[NDArray[np.int64]] = []
+        self.noise_rows: list[NDArray[np.int64]] = []  # the rows of y - s, per measurement
         eye = np.eye(n * nx)
         for _ in range(n_meas):
             y = b.cols(y_lo, y_hi)
-            b.rows(noise_lo, noise_hi, (y, eye), (self.s, -eye))
+            self.noise_rows.append(b.rows(noise_lo, noise_hi, (y, eye), (self.s, -eye)))
             self.y.append(y)
         if region is not None:  # rel_low <= p_j - p_i <= rel_high (infinite sides are no-ops)
             pij = np.concatenate([self.s[j * nx : j * nx + 2], self.s[i * nx : i * nx + 2]])

@@ -39,9 +39,17 @@ class PieceSearch:
         points found stay inside the target when the real policies are evaluated at them (the
         LP meets its rows only to its feasibility tolerance); ``0``: the model's own rows, whose
         points are feasible starts for the model's MILP.
+    :param true_noise: solve with each measurement in the true ``eps`` box of the state and in
+        X, not in the model's box (wider by the float32 slack of the observations, which the
+        MILPs' minima use): its points are then members up to the LP's tolerances and the
+        float32 rounding of the policy input, with no move into the box that would change the
+        policies' output and eat the target margin (on ``vector-field-10``, moving the points
+        of the model's box took up to 9e-6 of the 1e-5 margin).
     """
 
-    def __init__(self, model: PairModel, target_margin: float = 0.0) -> None:
+    def __init__(
+        self, model: PairModel, target_margin: float = 0.0, true_noise: bool = False
+    ) -> None:
         if target_margin < 0:
             raise ValueError(f"target_margin: must be >= 0, got {target_margin!r}")
         self.model = model
@@ -57,6 +65,16 @@ class PieceSearch:
             a = model.arrays
             self.h.changeRowsBounds(len(rows), rows, a["row_lo"][rows],
                                     a["row_hi"][rows] - target_margin)  # fmt: skip
+        if true_noise:
+            system = model.system
+            eps = np.broadcast_to(system.eps, system.x_low.shape).reshape(-1)
+            x_lo, x_hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+            a = model.arrays
+            for noise, y in zip(model.noise_rows, model.y, strict=True):
+                self.h.changeRowsBounds(len(noise), noise.astype(np.int32), -eps, eps)
+                lo = np.maximum(a["col_lo"][y], x_lo)
+                hi = np.minimum(a["col_hi"][y], x_hi)
+                self.h.changeColsBounds(len(y), y.astype(np.int32), lo, hi)
 
     def pattern(self, seen: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
         """The binaries' values (0/1) of the piece that contains the measurements ``seen``

@@ -4,9 +4,11 @@ The MILPs' solutions are feasible points of the pair model, which meets its rows
 HiGHS's tolerances and bounds the policy input by the float32-widened noise radius; a point on
 the boundary of the target (where every minimum lies) may fall just outside it when the real
 policies are evaluated. So each candidate is moved first: the LP of its linear piece
-(:class:`shield.verify.pieces.PieceSearch`) with the target shrunk by ``1e-5`` gives the best
-point of that piece for the direction, which is then put exactly into X and into the ``eps``
-noise box and checked with the real policies (:func:`shield.certificate.witness.is_member`).
+(:class:`shield.verify.pieces.PieceSearch`) with the target shrunk by ``1e-5`` and the
+measurement in the true ``eps`` box gives the best point of that piece for the direction, which
+is then put exactly into X and into the ``eps`` noise box (a move of the LP's tolerance,
+:func:`shield.certificate.witness.measurement_near`) and checked with the real policies
+(:func:`shield.certificate.witness.is_member`).
 Only checked members become witnesses; a direction without one gets ``None``.
 """
 
@@ -68,7 +70,7 @@ def step_witnesses(
         return [None] * len(D)
     model = PairModel(system, networks, i, j, target, bounds, region=region,
                       next_state_in_domain=next_state_in_domain)  # fmt: skip
-    pieces = PieceSearch(model, target_margin=TARGET_MARGIN)
+    pieces = PieceSearch(model, target_margin=TARGET_MARGIN, true_noise=True)
     cols = model.objective_columns()
     rel = np.array([x[cols[2:]] - x[cols[:2]] for x in points])  # (M, 2): p_j - p_i
     out: list[Witness | None] = []

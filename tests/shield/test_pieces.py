@@ -68,3 +68,28 @@ def test_target_margin_keeps_points_inside_the_target():
     assert moved >= 3
     with pytest.raises(ValueError, match="target_margin"):
         PieceSearch(model, target_margin=-1.0)
+
+
+def test_true_noise_keeps_measurements_in_the_eps_box():
+    """With ``true_noise`` the points found have their measurement within ``eps`` of the true
+    state and in X (to the LP's tolerance), where the model's own box is wider by the float32
+    slack and the plain LP's points use it; the true box can only make the best value worse."""
+    system, nets, model = _small_model()
+    plain = PieceSearch(model, target_margin=1e-5)
+    true = PieceSearch(model, target_margin=1e-5, true_noise=True)
+    eps = np.broadcast_to(system.eps, system.x_low.shape).reshape(-1)
+    lo, hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
+    widest = solved = 0.0
+    for c, pattern in _member_patterns(model, unit_directions(12)):
+        v0, x0 = plain.solve(pattern, c)
+        v1, x1 = true.solve(pattern, c)
+        if x0 is None or x1 is None:
+            continue
+        solved += 1
+        widest = max(widest, np.max(np.abs(x0[model.y[0]] - x0[model.s]) - eps))
+        y, s = x1[model.y[0]], x1[model.s]
+        assert np.all(np.abs(y - s) <= eps + 1e-9)
+        assert np.all((y >= lo - 1e-9) & (y <= hi + 1e-9))
+        assert v1 >= v0 - 1e-9
+    assert solved >= 3
+    assert widest > 1e-7  # the plain LP's points use the float32 slack
