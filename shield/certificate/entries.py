@@ -3,7 +3,6 @@ online check reads, and the JSON checks that name the first bad field."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from functools import cached_property
 from typing import Any
@@ -19,7 +18,7 @@ from shield.certificate.rbpoa import (
     polygon_from_offsets,
     step_verified_safe,
 )
-from shield.certificate.schema import field_error, finite_matrix, is_number, need_field
+from shield.certificate.schema import field_error, finite_matrix, is_finite_number, need_field
 from shield.certificate.witness import Witness
 
 __all__ = ["PairEntry", "PairSets", "PolicyRecord", "StepEntry", "StepProfile"]
@@ -184,7 +183,7 @@ class StepEntry:
         for k, o in enumerate(offsets):
             if o is None:
                 continue
-            if not is_number(o) or not math.isfinite(o):
+            if not is_finite_number(o):
                 raise field_error(f"field {where}offsets[{k}] should be finite or null")
             if empty:
                 raise field_error(f"field {where}offsets[{k}] should be null (empty)")
@@ -284,7 +283,7 @@ class PairEntry:
         ):
             raise field_error(f"field {where}agents should be [i, j], 0 <= i < j < N")
         seconds = need_field(pair, "seconds", where, (int, float))
-        if not math.isfinite(seconds) or seconds < 0:
+        if not is_finite_number(seconds) or seconds < 0:
             raise field_error(f"field {where}seconds should be finite and >= 0")
         safe = need_field(pair, "verified_safe", where, bool)
         step_list = need_field(pair, "steps", where, list)

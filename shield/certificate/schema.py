@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -12,6 +13,7 @@ __all__ = [
     "MAX_DIRECTIONS",
     "field_error",
     "finite_matrix",
+    "is_finite_number",
     "is_number",
     "need_field",
 ]
@@ -58,3 +60,14 @@ def finite_matrix(value: Any, where: str, cols: int) -> NDArray[np.float64]:
 def is_number(value: Any) -> bool:
     """An int or float that is not a bool."""
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def is_finite_number(value: Any) -> bool:
+    """:func:`is_number` and finite as a float64 (JSON's integers are unbounded: ``1e400``
+    written as an integer has no float, and is not finite)."""
+    if not is_number(value):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
-from shield.certificate.schema import field_error, finite_matrix, is_number
+from shield.certificate.schema import field_error, finite_matrix, is_finite_number
 from shield.network import ReLUNetwork
 
 __all__ = [
@@ -86,7 +86,7 @@ class Witness:
         if state.shape != shape or any(y.shape != shape for y in meas):
             raise field_error(f"field {where}: state and measurements should have shape {shape}")
         value = data.get("value")
-        if not is_number(value) or not np.isfinite(value):
+        if not is_finite_number(value):
             raise field_error(f"field {where}.value should be a finite number")
         return cls(state, meas, float(value))
 

@@ -141,6 +141,22 @@ def test_fuzz_mutations_refused_naming_the_field_or_meaning_kept(real):
     assert refused >= 200 and accepted >= 20 and undetectable <= accepted
 
 
+@pytest.mark.parametrize("field", ["witness", "offset", "seconds"])
+def test_huge_integers_are_refused_naming_the_field(real, field):
+    """JSON's integers are unbounded: ``10**40`` as a witness's value, an offset or a pair's
+    seconds is refused like any bad number (it has no float64 check to pass by accident)."""
+    d = copy.deepcopy(real["data"])
+    pair = d["pairs"][0]
+    if field == "witness":
+        pair["steps"][0]["witnesses"][0]["value"] = 10**400
+    elif field == "offset":
+        pair["steps"][0]["offsets"][0] = 10**400
+    else:
+        pair["seconds"] = 10**400
+    with pytest.raises(ValueError, match="field pairs\\[0\\]"):
+        Certificate.from_dict(d)
+
+
 def _unsafe_empty(data: dict, step: int = 0) -> dict:
     d = copy.deepcopy(data)
     st = d["pairs"][0]["steps"][step]
