@@ -34,6 +34,7 @@ __all__ = [
     "falsify_empty",
     "is_member",
     "measurement_near",
+    "member_refusal",
     "step_target",
     "witness_value",
 ]
@@ -141,17 +142,31 @@ def is_member(
         position (the collision set, or an RBPOA as half-planes; it may be unbounded).
     :param next_state_in_domain: also require both next states in X.
     """
+    return member_refusal(system, networks, agents, witness, target, next_state_in_domain) is None
+
+
+def member_refusal(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    agents: tuple[int, int],
+    witness: Witness,
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    next_state_in_domain: bool = False,
+) -> str | None:
+    """Why ``witness`` is not a member (:func:`is_member`, the same parameters), in words with
+    the amount it misses by; ``None``: it is a member."""
     i, j = agents
     s = witness.state
     shape = (system.n_agents, system.state_dim)
     if s.shape != shape or any(y.shape != shape for y in witness.measurements):
-        return False
+        return f"shape: state and measurements should be {shape}"
     if not (np.all(s >= system.x_low) and np.all(s <= system.x_high)):
-        return False
+        return "the state is outside X"
     for y in witness.measurements:
-        if not (np.all(np.abs(y - s) <= system.eps) and np.all(y >= system.x_low)
-                and np.all(y <= system.x_high)):  # fmt: skip
-            return False
+        if not np.all(np.abs(y - s) <= system.eps):
+            return f"a measurement is {np.max(np.abs(y - s) - system.eps):.3g} outside the eps box"
+        if not (np.all(y >= system.x_low) and np.all(y <= system.x_high)):
+            return "a measurement is outside X"
     seen = witness.measurements
     u = np.zeros((system.n_agents, system.control_dim))
     for slot, a in enumerate((i, j)):
@@ -160,9 +175,12 @@ def is_member(
     nxt = system.step(s, u)  # clips u to U
     if next_state_in_domain and not (np.all(nxt[[i, j]] >= system.x_low[[i, j]])
                                      and np.all(nxt[[i, j]] <= system.x_high[[i, j]])):
-        return False  # fmt: skip
-    H, d = target
-    return bool(np.all(np.asarray(H) @ (nxt[j, :2] - nxt[i, :2]) <= np.asarray(d)))
+        return "a next state is outside X"  # fmt: skip
+    H, d = np.asarray(target[0]), np.asarray(target[1])
+    rel = H @ (nxt[j, :2] - nxt[i, :2])
+    if not np.all(rel <= d):
+        return f"the next relative position is {np.max(rel - d):.3g} outside the target"
+    return None
 
 
 def step_target(

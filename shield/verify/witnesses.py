@@ -9,18 +9,26 @@ measurement in the true ``eps`` box gives the best point of that piece for the d
 is then put exactly into X and into the ``eps`` noise box (a move of the LP's tolerance,
 :func:`shield.certificate.witness.measurement_near`) and checked with the real policies
 (:func:`shield.certificate.witness.is_member`).
-Only checked members become witnesses; a direction without one gets ``None``.
+Only checked members become witnesses; a direction without one gets ``None``. The logger
+``shield.verify.witnesses`` says at ``DEBUG`` which candidates were refused and why.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
-from shield.certificate.witness import Witness, is_member, measurement_near, witness_value
+from shield.certificate.witness import (
+    Witness,
+    is_member,
+    measurement_near,
+    member_refusal,
+    witness_value,
+)
 from shield.network import ReLUNetwork
 from shield.verify.milp import LayerBounds, PairModel
 from shield.verify.pieces import PieceSearch
@@ -32,6 +40,9 @@ TARGET_MARGIN = 1e-5
 """How far inside the target the pieces' LPs put a witness's next relative position."""
 _TRIES = 3
 """Candidates tried per direction (the best ones for it), before giving up."""
+_log = logging.getLogger(__name__)
+"""At ``DEBUG``: every refused candidate and why (:func:`~shield.certificate.witness.
+member_refusal`), and every direction left without a witness."""
 
 
 def from_model_point(
@@ -74,20 +85,30 @@ def step_witnesses(
     cols = model.objective_columns()
     rel = np.array([x[cols[2:]] - x[cols[:2]] for x in points])  # (M, 2): p_j - p_i
     out: list[Witness | None] = []
-    for c in D:
+    debug = _log.isEnabledFor(logging.DEBUG)
+    for k, c in enumerate(D):
         found = None
         for m in np.argsort(rel @ c)[:_TRIES]:
             _, x = pieces.solve(np.round(points[m][pieces.binary]), c)
-            for cand in (x, points[m]):
+            for name, cand in (("its piece's LP point", x), ("the point itself", points[m])):
                 if cand is None:
+                    if debug:
+                        _log.debug("pair (%d, %d) direction %d, point %d: its piece's LP has no "
+                                   "optimum", i, j, k, m)  # fmt: skip
                     continue
                 w = from_model_point(model, cand, c)
-                if is_member(system, networks, (i, j), w, target, next_state_in_domain):
+                why = member_refusal(system, networks, (i, j), w, target, next_state_in_domain)
+                if why is None:
                     if found is None or w.value < found.value:
                         found = w
                     break
+                if debug:
+                    _log.debug("pair (%d, %d) direction %d, point %d, %s (value %.9g): refused, %s",
+                               i, j, k, m, name, w.value, why)  # fmt: skip
             if found is not None:
                 break
+        if found is None and debug:
+            _log.debug("pair (%d, %d) direction %d: no witness", i, j, k)
         out.append(found)
     return out
 

@@ -11,7 +11,8 @@ import pytest
 
 import rebar_env
 from rebar_env.scenarios import make_scenario
-from shield.certificate import Certificate, is_member, load_certificate, load_policies
+from shield.certificate import Certificate, Witness, is_member, load_certificate, load_policies
+from shield.certificate.witness import member_refusal
 from shield.runtime.wrapper import ShieldWrapper
 from shield.verify.milp import PairModel
 from shield.verify.pair_bounds import interval_pair_bounds
@@ -90,11 +91,13 @@ def test_witness_measurements_at_the_noise_bound_are_members():
     s = np.zeros((system.n_agents, system.state_dim))
     s[:, :2] = np.resize(_ROUNDS_OUT, (system.n_agents, 2))
     eps = system.eps
-    assert np.any(np.abs(np.clip(s - 1.0, s - eps, s + eps) - s) > eps)  # the premise
+    naive = Witness(s, (np.clip(s - 1.0, s - eps, s + eps),), 0.0)  # the premise: refused
+    anywhere = (np.zeros((0, 2)), np.zeros(0))  # every next state is in this target
+    why = member_refusal(system, nets, (0, 1), naive, anywhere)
+    assert why is not None and "outside the eps box" in why
     x = np.zeros(model.n_col)
     x[model.s] = s.reshape(-1)
     x[model.y[0]] = s.reshape(-1) - noise_radius(system)
-    anywhere = (np.zeros((0, 2)), np.zeros(0))  # every next state is in this target
     c = np.array([1.0, 0.0])
     w = from_model_point(model, x, c)
     assert np.all(np.abs(w.measurements[0] - w.state) <= eps)
