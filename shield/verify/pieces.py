@@ -35,10 +35,11 @@ class PieceSearch:
     only the binaries' bounds and the costs).
 
     :param model: the pair model (its integrality is dropped here).
-    :param target_margin: solve with the target rows ``H Δ' <= d - target_margin``, so that the
-        points found stay inside the target when the real policies are evaluated at them (the
-        LP meets its rows only to its feasibility tolerance); ``0``: the model's own rows, whose
-        points are feasible starts for the model's MILP.
+    :param target_margin: solve with the target rows ``H Δ' <= d - target_margin`` (and, when
+        the model requires the next states in X, those that far inside X), so that the points
+        found stay inside the target when the real policies are evaluated at them (the LP meets
+        its rows only to its feasibility tolerance); ``0``: the model's own rows, whose points
+        are feasible starts for the model's MILP.
     :param true_noise: solve with each measurement in the true ``eps`` box of the state and in
         X, not in the model's box (wider by the float32 slack of the observations, which the
         MILPs' minima use): its points are then members up to the LP's tolerances and the
@@ -65,6 +66,18 @@ class PieceSearch:
             a = model.arrays
             self.h.changeRowsBounds(len(rows), rows, a["row_lo"][rows],
                                     a["row_hi"][rows] - target_margin)  # fmt: skip
+        if target_margin and model.next_state_in_domain:
+            # a minimum often steps a state onto a side of X (a velocity at its limit): without
+            # the margin, the float32 input of the real policies puts it just outside
+            a, system = model.arrays, model.system
+            for agent in (model.i, model.j):
+                cols = model.next[agent]
+                lo = np.maximum(a["col_lo"][cols], system.x_low[agent] + target_margin)
+                hi = np.minimum(a["col_hi"][cols], system.x_high[agent] - target_margin)
+                keep = lo <= hi  # a side narrower than the margin keeps its bounds
+                self.h.changeColsBounds(len(cols), cols.astype(np.int32),
+                                        np.where(keep, lo, a["col_lo"][cols]),
+                                        np.where(keep, hi, a["col_hi"][cols]))  # fmt: skip
         if true_noise:
             system = model.system
             eps = np.broadcast_to(system.eps, system.x_low.shape).reshape(-1)

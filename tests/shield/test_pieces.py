@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 
 from rebar_env.geometry import unit_directions
+from rebar_env.scenarios import make_scenario
+from shield.verify.milp import PairModel
+from shield.verify.pair_bounds import interval_pair_bounds
 from shield.verify.pieces import PieceSearch
 from shield.verify.search import DirectionSolver
+from shield.verify.uncertainty import full_region
 
-from .test_search import _small_model
+from .test_search import _small_model, _small_nets
 
 
 def _rel_next(system, nets, x, model):
@@ -93,3 +97,29 @@ def test_true_noise_keeps_measurements_in_the_eps_box():
         assert v1 >= v0 - 1e-9
     assert solved >= 3
     assert widest > 1e-7  # the plain LP's points use the float32 slack
+
+
+def test_target_margin_keeps_next_states_inside_x():
+    """With the next states required in X, the margin keeps the points' next states that far
+    inside X too (a minimum steps a state onto a side of X, where the float32 input of the real
+    policies would put it just outside)."""
+    system = make_scenario("rvo-pair-di").system
+    nets = _small_nets(np.random.default_rng(2), system.joint_state_dim)
+    target = (system.collision.H, system.collision.d)
+    region = full_region(system, 0, 1, target)
+    bounds = interval_pair_bounds(system, nets, 0, 1, region)
+    model = PairModel(system, nets, 0, 1, target, bounds, region=region, next_state_in_domain=True)
+    plain, shrunk = PieceSearch(model), PieceSearch(model, target_margin=1e-3)
+    on_side = solved = 0
+    for c, pattern in _member_patterns(model, unit_directions(12)):
+        _, x0 = plain.solve(pattern, c)
+        _, x1 = shrunk.solve(pattern, c)
+        if x0 is None or x1 is None:
+            continue
+        solved += 1
+        for a in (0, 1):
+            n0, n1 = x0[model.next[a]], x1[model.next[a]]
+            on_side += np.any((n0 <= system.x_low[a] + 1e-9) | (n0 >= system.x_high[a] - 1e-9))
+            assert np.all(n1 >= system.x_low[a] + 1e-3 - 1e-9)
+            assert np.all(n1 <= system.x_high[a] - 1e-3 + 1e-9)
+    assert solved >= 3 and on_side >= 1  # the plain LP's points do reach a side of X
