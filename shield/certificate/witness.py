@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rebar_env.system import MultiAgentSystem
-from shield.certificate.schema import field_error, finite_matrix, is_number
+from shield.certificate.schema import field_error, finite_matrix, is_finite_number
 from shield.network import ReLUNetwork
 
 __all__ = [
@@ -33,6 +33,8 @@ __all__ = [
     "audit_witnesses",
     "falsify_empty",
     "is_member",
+    "measurement_near",
+    "member_refusal",
     "step_target",
     "witness_value",
 ]
@@ -85,7 +87,7 @@ class Witness:
         if state.shape != shape or any(y.shape != shape for y in meas):
             raise field_error(f"field {where}: state and measurements should have shape {shape}")
         value = data.get("value")
-        if not is_number(value) or not np.isfinite(value):
+        if not is_finite_number(value):
             raise field_error(f"field {where}.value should be a finite number")
         return cls(state, meas, float(value))
 
@@ -93,6 +95,31 @@ class Witness:
 def witness_value(direction: NDArray[np.float64], state: NDArray[np.float64], i: int, j: int):
     """``direction . (p_j - p_i)`` at ``state`` ``(N, nx)``."""
     return float(np.asarray(direction, dtype=np.float64) @ (state[j, :2] - state[i, :2]))
+
+
+def measurement_near(
+    system: MultiAgentSystem, state: NDArray[np.float64], y: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``y`` put into X and into the ``eps`` box of ``state`` (a state of X, ``(N, nx)``) as
+    :func:`is_member` tests it: ``|y - state| <= eps`` computed in floating point.
+
+    Clipping to ``[state - eps, state + eps]`` is not enough: ``state - eps`` is rounded, and
+    ``y - state`` of the clipped value can exceed ``eps`` by an ulp (on ``vector-field-10``, X =
+    [-10, 10] and ``eps = 0.5``: positions in (-8, -7.5), where ``state - eps`` crosses -8; the
+    MILPs' minima put many measurements at that end of their box). Each component still outside
+    is moved towards ``state`` one ulp at a time (a few ulps at most; ``y`` stays in X because
+    ``state`` is), so the recorded measurement is within a few ulps of the clipped one and is
+    what the policies are checked with.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    eps = np.broadcast_to(system.eps, s.shape)
+    y = np.clip(np.clip(y, s - eps, s + eps), system.x_low, system.x_high)
+    for _ in range(64):  # rounded subtraction is monotone: |y - s| shrinks with each ulp
+        out = np.abs(y - s) > eps
+        if not np.any(out):
+            break
+        y = np.where(out, np.nextafter(y, s), y)
+    return y
 
 
 def is_member(
@@ -115,17 +142,31 @@ def is_member(
         position (the collision set, or an RBPOA as half-planes; it may be unbounded).
     :param next_state_in_domain: also require both next states in X.
     """
+    return member_refusal(system, networks, agents, witness, target, next_state_in_domain) is None
+
+
+def member_refusal(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    agents: tuple[int, int],
+    witness: Witness,
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    next_state_in_domain: bool = False,
+) -> str | None:
+    """Why ``witness`` is not a member (:func:`is_member`, the same parameters), in words with
+    the amount it misses by; ``None``: it is a member."""
     i, j = agents
     s = witness.state
     shape = (system.n_agents, system.state_dim)
     if s.shape != shape or any(y.shape != shape for y in witness.measurements):
-        return False
+        return f"shape: state and measurements should be {shape}"
     if not (np.all(s >= system.x_low) and np.all(s <= system.x_high)):
-        return False
+        return "the state is outside X"
     for y in witness.measurements:
-        if not (np.all(np.abs(y - s) <= system.eps) and np.all(y >= system.x_low)
-                and np.all(y <= system.x_high)):  # fmt: skip
-            return False
+        if not np.all(np.abs(y - s) <= system.eps):
+            return f"a measurement is {np.max(np.abs(y - s) - system.eps):.3g} outside the eps box"
+        if not (np.all(y >= system.x_low) and np.all(y <= system.x_high)):
+            return "a measurement is outside X"
     seen = witness.measurements
     u = np.zeros((system.n_agents, system.control_dim))
     for slot, a in enumerate((i, j)):
@@ -134,9 +175,12 @@ def is_member(
     nxt = system.step(s, u)  # clips u to U
     if next_state_in_domain and not (np.all(nxt[[i, j]] >= system.x_low[[i, j]])
                                      and np.all(nxt[[i, j]] <= system.x_high[[i, j]])):
-        return False  # fmt: skip
-    H, d = target
-    return bool(np.all(np.asarray(H) @ (nxt[j, :2] - nxt[i, :2]) <= np.asarray(d)))
+        return "a next state is outside X"  # fmt: skip
+    H, d = np.asarray(target[0]), np.asarray(target[1])
+    rel = H @ (nxt[j, :2] - nxt[i, :2])
+    if not np.all(rel <= d):
+        return f"the next relative position is {np.max(rel - d):.3g} outside the target"
+    return None
 
 
 def step_target(
