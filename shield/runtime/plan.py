@@ -246,10 +246,12 @@ class StoppingPlanner:
 
     def stays_in_domain(self, lo: NDArray, hi: NDArray, u: NDArray) -> bool:
         """Whether every agent's next-state box (``[lo, hi]`` pushed through ``u``, in U) lies
-        in the domain X."""
+        in the domain X. A preference, not a safety test: no rounding pad is added, so that a
+        component the dynamics give exactly (a single integrator's velocity, its control at the
+        bound of U) is not refused for the pad alone."""
         centre, radius = self.box.centre_radius(lo, hi)
         nxt = self.system.step(centre, u, clipped=True)
-        r = np.einsum("nij,nj->ni", self.box.abs_a, radius) + self.box.pad
+        r = np.einsum("nij,nj->ni", self.box.abs_a, radius)
         sys_ = self.system
         return bool(np.all(nxt - r >= sys_.x_low) and np.all(nxt + r <= sys_.x_high))
 

@@ -277,3 +277,18 @@ def test_a_proposal_that_leaves_x_is_still_refused(tmp_path):
     _, _, _, _, infos = env.step(dict(zip(env.possible_agents, out, strict=True)))
     assert infos["agent_0"]["shield"]["shield_intervened"]
     assert system.in_domain(env.unwrapped.true_state).all()
+
+
+def test_a_control_at_the_bound_of_u_stays_in_x():
+    """A single integrator's next velocity is its control, given exactly: a control at the bound
+    of U (and so a velocity at the bound of X) stays in X; one past a wall does not."""
+    system = rebar_env.make_scenario("rvo-pair-si").system
+    planner = StoppingPlanner(system)
+    y = np.array([[5.0, 5.0, 0.0, 0.0], [2.0, 2.0, 0.0, 0.0]])
+    planner.box.reset(y[None])
+    lo, hi = planner.box.lo, planner.box.hi
+    full = np.array([[1.0, 0.0], [0.0, -1.0]])
+    assert planner.stays_in_domain(lo, hi, full)
+    y[0, 0] = system.x_high[0, 0] - 1.2  # the box's edge ends 0.3 past the wall
+    planner.box.reset(y[None])
+    assert not planner.stays_in_domain(planner.box.lo, planner.box.hi, full)
