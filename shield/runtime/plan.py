@@ -49,7 +49,7 @@ from shield.highs import new_highs, rowwise_model
 from shield.runtime.emergency import separating_normals
 from shield.runtime.kernels import box_update, centre_radius, plan_margin
 
-__all__ = ["KEEP_MARGIN", "PLAN_MARGIN", "STOP_TOL", "StateBox", "StoppingPlanner"]
+__all__ = ["KEEP_MARGIN", "PLAN_MARGIN", "STOP_TOL", "StateBox", "StoppingPlanner", "brake_gain"]
 
 PLAN_MARGIN = 1e-4
 """The distance by which a new plan's boxes must miss every collision set."""
@@ -61,6 +61,13 @@ REST_STEPS = 5
 """Zero-control steps checked after a plan: a state whose positions stay put for ``state + 1``
 steps of an affine map stays put forever (its characteristic recurrence)."""
 _INF = highspy.kHighsInf
+
+
+def brake_gain(system: MultiAgentSystem) -> NDArray[np.float64]:
+    """Per agent, the matrix ``K`` of the braking law ``u = clip(-K (A_v x + c_v), U)``: the
+    control bringing the next velocity closest to 0 (least squares, ``K = pinv(B_v)``),
+    ``(N, 2, 2)``."""
+    return np.linalg.pinv(system.B[:, 2:4, :])
 
 
 def _rounding_pad(system: MultiAgentSystem) -> float:
@@ -163,9 +170,7 @@ class StoppingPlanner:
         self.normals, self.support = separating_normals(system.collision)
         self.abs_normals = np.abs(self.normals)
         self.zero = system.clip_control(np.zeros((n, 2)))
-        # the braking law: the control that brings the next velocity closest to 0
-        vel = slice(2, 4)
-        self._brake_gain = np.linalg.pinv(system.B[:, vel, :])  # (N, 2, 2)
+        self._brake_gain = brake_gain(system)  # the braking law
         # rest: positions constant under the zero control for REST_STEPS steps, a linear
         # condition Q x + q = 0 on the state (rows reduced to a basis; none for single
         # integrators)

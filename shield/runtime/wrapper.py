@@ -104,7 +104,7 @@ from shield.network import ReLUNetwork
 from shield.runtime.emergency import SAFE_MARGIN, EmergencySearch
 from shield.runtime.infos import EPISODE_TOTALS, INFO_FORMATS, event_code, write_flat
 from shield.runtime.online import OnlineChecker
-from shield.runtime.plan import KEEP_MARGIN, PLAN_MARGIN, StoppingPlanner
+from shield.runtime.plan import KEEP_MARGIN, PLAN_MARGIN, StoppingPlanner, brake_gain
 from shield.runtime.reach import BackupReach
 from shield.runtime.stack import NetworkStack
 
@@ -252,6 +252,7 @@ class ShieldWrapper(BaseParallelWrapper):
         self._reach = (
             BackupReach(system, self.backup) if exact_reach and self.horizon == 1 else None
         )
+        self._brake_gain = brake_gain(system)  # the braking law (:meth:`_brake`)
         planning = stopping_plan and mode == "shield"  # flag mode decides nothing
         self._planner = StoppingPlanner(system, plan_horizon) if planning else None
         self._plan: NDArray | None = None  # the current stopping plan, (H, N, 2)
@@ -701,12 +702,8 @@ class ShieldWrapper(BaseParallelWrapper):
         """The joint action that brings every agent's next velocity closest to 0 (least squares
         of ``A_v y + B_v u + c_v = 0``), clipped to U; 0 for single integrators."""
         sys_ = self._system
-        vel = slice(2, 4)
-        u = np.empty((sys_.n_agents, 2))
-        for k in range(sys_.n_agents):
-            rhs = -(sys_.A[k, vel] @ y[k] + sys_.c[k, vel])
-            u[k] = np.linalg.lstsq(sys_.B[k, vel], rhs, rcond=None)[0]
-        return sys_.clip_control(u)
+        drift = np.einsum("nij,nj->ni", sys_.A[:, 2:4, :], y) + sys_.c[:, 2:4]
+        return sys_.clip_control(-np.einsum("nij,nj->ni", self._brake_gain, drift))
 
     def _annotate(self, infos, proposed, applied, switched, event):
         """Add ``info[agent]["shield"]`` (fresh dicts and lists every step) to the env's infos."""

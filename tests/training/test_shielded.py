@@ -341,5 +341,4 @@ def test_train_rl_with_stopping_plans(cert_path, tmp_path):
                  "--no-progress"]) == 0  # fmt: skip
     done = json.loads((out / "summary.json").read_text())
     assert done["shield"]["events"]["stopping_plan"] > 0
-    assert done["evaluation_shielded"]["events"]["stopping_plan"] >= 0
     assert done["evaluation_shielded"]["collision_rate"] == 0
