@@ -40,6 +40,10 @@ class PieceSearch:
         found stay inside the target when the real policies are evaluated at them (the LP meets
         its rows only to its feasibility tolerance); ``0``: the model's own rows, whose points
         are feasible starts for the model's MILP.
+    :param domain_margin: how far inside X the next states are kept when the model requires
+        them in X (``None``: ``target_margin``). ``0`` where a margin would empty the piece: a
+        single integrator's next velocity is its control, which a saturated piece fixes at the
+        bound of U, equal to X's.
     :param true_noise: solve with each measurement in the true ``eps`` box of the state and in
         X, not in the model's box (wider by the float32 slack of the observations, which the
         MILPs' minima use): its points are then members up to the LP's tolerances and the
@@ -49,10 +53,17 @@ class PieceSearch:
     """
 
     def __init__(
-        self, model: PairModel, target_margin: float = 0.0, true_noise: bool = False
+        self,
+        model: PairModel,
+        target_margin: float = 0.0,
+        true_noise: bool = False,
+        domain_margin: float | None = None,
     ) -> None:
         if target_margin < 0:
             raise ValueError(f"target_margin: must be >= 0, got {target_margin!r}")
+        domain_margin = target_margin if domain_margin is None else float(domain_margin)
+        if not domain_margin >= 0:
+            raise ValueError(f"domain_margin: must be >= 0, got {domain_margin!r}")
         self.model = model
         self.pre, self.threshold, self.binary = model.switches()
         self._binary32 = self.binary.astype(np.int32)
@@ -66,14 +77,14 @@ class PieceSearch:
             a = model.arrays
             self.h.changeRowsBounds(len(rows), rows, a["row_lo"][rows],
                                     a["row_hi"][rows] - target_margin)  # fmt: skip
-        if target_margin and model.next_state_in_domain:
+        if domain_margin and model.next_state_in_domain:
             # a minimum often steps a state onto a side of X (a velocity at its limit): without
             # the margin, the float32 input of the real policies puts it just outside
             a, system = model.arrays, model.system
             for agent in (model.i, model.j):
                 cols = model.next[agent]
-                lo = np.maximum(a["col_lo"][cols], system.x_low[agent] + target_margin)
-                hi = np.minimum(a["col_hi"][cols], system.x_high[agent] - target_margin)
+                lo = np.maximum(a["col_lo"][cols], system.x_low[agent] + domain_margin)
+                hi = np.minimum(a["col_hi"][cols], system.x_high[agent] - domain_margin)
                 keep = lo <= hi  # a side narrower than the margin keeps its bounds
                 self.h.changeColsBounds(len(cols), cols.astype(np.int32),
                                         np.where(keep, lo, a["col_lo"][cols]),

@@ -81,7 +81,10 @@ def step_witnesses(
         return [None] * len(D)
     model = PairModel(system, networks, i, j, target, bounds, region=region,
                       next_state_in_domain=next_state_in_domain)  # fmt: skip
-    pieces = PieceSearch(model, target_margin=TARGET_MARGIN, true_noise=True)
+    searches = [("its piece's LP point", PieceSearch(model, TARGET_MARGIN, true_noise=True))]
+    if next_state_in_domain:  # the margin inside X can empty a saturated piece (PieceSearch)
+        searches.append(("its piece's LP point with the next states on X's sides",
+                         PieceSearch(model, TARGET_MARGIN, true_noise=True, domain_margin=0.0)))
     cols = model.objective_columns()
     rel = np.array([x[cols[2:]] - x[cols[:2]] for x in points])  # (M, 2): p_j - p_i
     out: list[Witness | None] = []
@@ -89,12 +92,13 @@ def step_witnesses(
     for k, c in enumerate(D):
         found = None
         for m in np.argsort(rel @ c)[:_TRIES]:
-            _, x = pieces.solve(np.round(points[m][pieces.binary]), c)
-            for name, cand in (("its piece's LP point", x), ("the point itself", points[m])):
+            pattern = np.round(points[m][searches[0][1].binary])
+            candidates = [(name, pieces.solve(pattern, c)[1]) for name, pieces in searches]
+            for name, cand in [*candidates, ("the point itself", points[m])]:
                 if cand is None:
                     if debug:
-                        _log.debug("pair (%d, %d) direction %d, point %d: its piece's LP has no "
-                                   "optimum", i, j, k, m)  # fmt: skip
+                        _log.debug("pair (%d, %d) direction %d, point %d: no %s (its piece's LP "
+                                   "has no optimum)", i, j, k, m, name)  # fmt: skip
                     continue
                 w = from_model_point(model, cand, c)
                 why = member_refusal(system, networks, (i, j), w, target, next_state_in_domain)

@@ -27,12 +27,16 @@ from .test_search import _small_nets
 _ROUNDS_OUT = (-7.561955573293875, -7.5114280353130125, -7.525894900810459, -7.765043693939115)
 
 
-def test_reference_witnesses_are_members_close_to_the_exact_minima(reference):
-    """On the double-integrator reference pair every direction has a witness, each a member,
-    each at most 1e-4 above the published exact minimum and not below it: the offsets are within
-    that of the exact values, seen without trusting the solver."""
-    system, nets, D, ref_min = reference_case(reference, "double_integrator_epoch15")
-    step = reference_result(reference, "double_integrator_epoch15").steps[0]
+@pytest.mark.parametrize("case", ["double_integrator_epoch15", "single_integrator_epoch19"])
+def test_reference_witnesses_are_members_close_to_the_exact_minima(reference, case):
+    """On the reference pairs every direction has a witness, each a member, each at most 1e-4
+    above the published exact minimum and not below it: the offsets are within that of the
+    exact values, seen without trusting the solver. (On the single integrator, a witness whose
+    control is saturated has its next velocity on X's side: a margin inside X there left 10 of
+    40 directions without a witness.)"""
+    system, nets, D, ref_min = reference_case(reference, case)
+    step = reference_result(reference, case).steps[0]
+    assert all(w is not None for w in step.witnesses)
     values = np.array([w.value for w in step.witnesses])
     assert np.all(values >= ref_min - 1e-9)  # a member cannot beat the exact minimum
     assert np.all(values <= ref_min + 1e-4)
