@@ -2,13 +2,18 @@
 
 Usage: python benchmarks/bench_solvers.py [--cases si,di] [--json PATH]
 
-Runs ``verify_pair`` on a reference pair in one process and writes every direction's MILP, as
-HiGHS is about to solve it (our model, its cost and its starting point), to an MPS file. Then
-solves each file, one thread, with HiGHS and our options, and with SCIP (``pyscipopt``) and
-Gurobi (``gurobipy``) when they are installed (neither is a dependency: ``pip install pyscipopt
-gurobipy``; gurobipy's size-limited license covers these models), the solvers taking turns on
-each file. Prints the seconds, the nodes and the largest difference of the dual bounds from
-HiGHS's. The verifier itself only uses HiGHS; this measures what another solver would change.
+Runs ``verify_pair`` on a reference pair in one process, twice: with each direction's MILP over
+the whole feasible set (``sublevel=False``: the MILPs of the previous verifier and of the
+paper's code) and as the verifier runs it (over each direction's sublevel set, after tightening
+its first layer there: :class:`shield.verify.search.DirectionSolver`). Every MILP, as HiGHS is
+about to solve it (the model, its cost and its starting point), is written to an MPS file, and
+the seconds the verifier spent tightening before it are recorded. Then each file is solved, one
+thread, with HiGHS and our options, and with SCIP (``pyscipopt``) and Gurobi (``gurobipy``)
+when they are installed (neither is a dependency: ``pip install pyscipopt gurobipy``;
+gurobipy's size-limited license covers these models), the solvers taking turns on each file.
+Prints the seconds (the sliced rows include the tightening seconds), the nodes and the largest
+difference of the dual bounds from HiGHS's on the same MILPs. The verifier itself only uses
+HiGHS; this measures what another solver would change.
 """
 
 from __future__ import annotations
@@ -38,41 +43,44 @@ CASES = {"si": ("single_integrator_epoch19", "rvo-pair-si"),
          "di": ("double_integrator_epoch15", "rvo-pair-di")}  # fmt: skip
 
 
-def export_milps(case: str, folder: Path) -> list[tuple[Path, np.ndarray]]:
-    """Every MILP of the reference pair's step as ``(mps file, starting point)``."""
+def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np.ndarray, float]]:
+    """Every MILP of the reference pair's step as ``(mps file, starting point, seconds spent
+    tightening before it)``; ``sublevel``: as the verifier solves them (over each direction's
+    sublevel set), else over the whole set."""
     ref = json.loads((SHARED / "rbpoa-reference.json").read_text())
     name, scenario = CASES[case]
     c = ref["cases"][name]
     system = make_scenario(scenario).system
     nets = [load_network(SHARED / p) for p in c["policies"]]
-    files: list[tuple[Path, np.ndarray]] = []
-    solve = search.DirectionSolver.solve
+    files: list[tuple[Path, np.ndarray, float]] = []
+    run_milp, tighten = search.DirectionSolver._run, search.tighten_bounds
+    spent = {"tightening": 0.0}
 
-    def recording_solve(self, direction):
-        h, start = self.h, {}
-        set_solution, run = h.setSolution, h.run
-
-        def keep(n, idx, values):
-            start["x"] = np.asarray(values, dtype=np.float64)
-            return set_solution(n, idx, values)
-
-        def write_then_run():
-            path = folder / f"{case}_{len(files):02d}.mps"
-            h.writeModel(str(path))
-            files.append((path, start.get("x", np.zeros(0))))
-            return run()
-
-        h.setSolution, h.run = keep, write_then_run
+    def timed_tighten(*args, **kwargs):
+        t = time.perf_counter()
         try:
-            return solve(self, direction)
+            return tighten(*args, **kwargs)
         finally:
-            h.setSolution, h.run = set_solution, run
+            spent["tightening"] += time.perf_counter() - t
 
-    search.DirectionSolver.solve = recording_solve
+    def recording_run(self, model, h, direction, start, t0):
+        path = folder / f"{case}_{len(files):02d}.mps"
+        cols = model.objective_columns().astype(np.int32)
+        h.changeColsCost(len(cols), cols, model.direction_cost(direction))
+        h.writeModel(str(path))
+        files.append((path, np.zeros(0) if start is None else np.asarray(start, np.float64),
+                      spent["tightening"]))  # fmt: skip
+        spent["tightening"] = 0.0
+        return run_milp(self, model, h, direction, start, t0)
+
+    search.DirectionSolver._run, search.tighten_bounds = recording_run, timed_tighten
+    spec_sublevel = search.StepSpec.sublevel
+    search.StepSpec.sublevel = sublevel
     try:
         verify_pair(system, nets, 0, 1, np.asarray(c["directions"]), next_state_in_domain=True)
     finally:
-        search.DirectionSolver.solve = solve
+        search.DirectionSolver._run, search.tighten_bounds = run_milp, tighten
+        search.StepSpec.sublevel = spec_sublevel
     return files
 
 
@@ -153,27 +161,31 @@ def main(argv=None) -> int:
     print(f"load average before: {os.getloadavg()}")
     results: dict = {}
     for case in args.cases.split(","):
-        with tempfile.TemporaryDirectory() as tmp:
-            files = export_milps(case, Path(tmp))
-            rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0} for name in solvers}
-            for k, (path, x) in enumerate(files):
-                names = list(solvers) if k % 2 == 0 else list(solvers)[::-1]  # take turns
-                bounds = {}
-                for name in names:
-                    seconds, nodes, bound = solvers[name](path, x)
-                    rows[name]["seconds"] += seconds
-                    rows[name]["nodes"] += nodes
-                    bounds[name] = bound
-                for name in solvers:
-                    diff = abs(bounds[name] - bounds["highs"])
-                    rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
-        results[case] = {"milps": len(files), **rows}
-        print(f"{case}: {len(files)} MILPs (one thread each)")
-        for name, r in rows.items():
-            ratio = r["seconds"] / rows["highs"]["seconds"]
-            print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS)  "
-                  f"nodes {r['nodes']:>7}  "
-                  f"max |bound - HiGHS| {r['max_bound_diff']:.1e}")  # fmt: skip
+        results[case] = {}
+        for sets, sublevel in (("whole set", False), ("sublevel sets", True)):
+            with tempfile.TemporaryDirectory() as tmp:
+                files = export_milps(case, Path(tmp), sublevel)
+                rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0}
+                        for name in solvers}  # fmt: skip
+                for k, (path, x, tightening) in enumerate(files):
+                    names = list(solvers) if k % 2 == 0 else list(solvers)[::-1]  # take turns
+                    bounds = {}
+                    for name in names:
+                        seconds, nodes, bound = solvers[name](path, x)
+                        rows[name]["seconds"] += seconds + tightening
+                        rows[name]["nodes"] += nodes
+                        bounds[name] = bound
+                    for name in solvers:
+                        diff = abs(bounds[name] - bounds["highs"])
+                        rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
+            results[case][sets] = {"milps": len(files), **rows}
+            print(f"{case}, MILPs over the {sets}: {len(files)} (one thread each"
+                  f"{', seconds with the tightening before each' if sublevel else ''})")
+            for name, r in rows.items():
+                ratio = r["seconds"] / results[case]["whole set"]["highs"]["seconds"]
+                print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS on the whole set)"
+                      f"  nodes {r['nodes']:>7}  "
+                      f"max |bound - HiGHS| {r['max_bound_diff']:.1e}")  # fmt: skip
     print(f"load average after: {os.getloadavg()}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": os.uname().nodename,

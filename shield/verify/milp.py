@@ -191,6 +191,9 @@ class PairModel:
     :param relax: drop integrality (the LP relaxation used by OBBT).
     :param region: restrict the true state to a cell (:class:`Region`, also bounding ``p_j - p_i``
         by rows); ``None``: all of X. ``bounds`` must be valid over the region.
+    :param cutoff: ``(c, v)``: keep only the states with ``c . (p_j - p_i) <= v`` (one row), the
+        sublevel set of a direction's objective below a known member's value (see
+        :mod:`shield.verify.search`); ``bounds`` must be valid over it.
     """
 
     def __init__(
@@ -205,6 +208,7 @@ class PairModel:
         next_state_in_domain: bool = False,
         relax: bool = False,
         region: Region | None = None,
+        cutoff: tuple[NDArray[np.float64], float] | None = None,
     ) -> None:
         n = system.n_agents
         nx = system.state_dim
@@ -213,6 +217,7 @@ class PairModel:
         self.next_state_in_domain = next_state_in_domain
         b = _Builder()
         self.region = region
+        self.bounds = bounds
         if region is None:
             s_lo, s_hi = system.x_low.reshape(-1), system.x_high.reshape(-1)
         else:
@@ -231,6 +236,11 @@ class PairModel:
         if region is not None:  # rel_low <= p_j - p_i <= rel_high (infinite sides are no-ops)
             pij = np.concatenate([self.s[j * nx : j * nx + 2], self.s[i * nx : i * nx + 2]])
             b.rows(region.rel_low, region.rel_high, (pij, np.hstack([np.eye(2), -np.eye(2)])))
+        self.cutoff = cutoff
+        if cutoff is not None:  # c . (p_j - p_i) <= v
+            c_dir, value = np.asarray(cutoff[0], dtype=np.float64), float(cutoff[1])
+            pij = np.concatenate([self.s[j * nx : j * nx + 2], self.s[i * nx : i * nx + 2]])
+            b.rows([-INF], [value], (pij, np.concatenate([c_dir, -c_dir])[None, :]))
         self.nets: dict[int, _NetCols] = {}
         for slot, agent in enumerate((i, j)):
             y = self.y[min(slot, n_meas - 1)]

@@ -85,6 +85,8 @@ def tighten_bounds(
     next_state_in_domain: bool = False,
     region: Region | None = None,
     rounds: int = 1,
+    cutoff: tuple[NDArray[np.float64], float] | None = None,
+    layers: Sequence[int] | None = None,
 ) -> tuple[dict[int, LayerBounds], TighteningReport]:
     """Optimisation-based bound tightening over the LP relaxation of the whole pair model.
 
@@ -100,6 +102,9 @@ def tighten_bounds(
 
     :param region: restrict the model to a cell (:class:`Region`); ``bounds`` must hold there.
     :param rounds: number of sweeps over the layers.
+    :param cutoff: ``(c, v)``: tighten over the sublevel set ``c . (p_j - p_i) <= v`` only
+        (:class:`PairModel`'s ``cutoff``); the bounds then hold there, not over the whole set.
+    :param layers: the layers to tighten (``None``: all; the raw outputs are the last layer).
     :return: the tightened bounds and a :class:`TighteningReport`. ``report.infeasible`` means the
         LP relaxation is infeasible (the MILP will be too); the bounds are then left as they were.
     """
@@ -108,12 +113,15 @@ def tighten_bounds(
         bounds = interval_pair_bounds(system, networks, i, j, region)
     bounds = {a: list(v) for a, v in bounds.items()}
     report = TighteningReport()
-    kwargs = dict(next_state_in_domain=next_state_in_domain, region=region)
-    report.binaries_before = PairModel(system, networks, i, j, target, bounds, **kwargs).n_binaries
+    kwargs = dict(next_state_in_domain=next_state_in_domain, region=region, cutoff=cutoff)
     depth = max(len(networks[a].weights) for a in (i, j))
     h = new_highs()
-    for k in [k for _ in range(max(1, int(rounds))) for k in range(depth)]:
+    sweep = range(depth) if layers is None else sorted({int(k) for k in layers} & set(range(depth)))
+    report.binaries_before = -1
+    for k in [k for _ in range(max(1, int(rounds))) for k in sweep]:
         model = PairModel(system, networks, i, j, target, bounds, relax=True, **kwargs)
+        if report.binaries_before < 0:  # the model of the bounds given (relax keeps the count)
+            report.binaries_before = model.n_binaries
         model.attach(h)
         cost = np.zeros(model.n_col)
         for agent in (i, j):
@@ -158,5 +166,7 @@ def tighten_bounds(
             if k + 1 < len(networks[agent].weights):
                 bounds[agent] = _propagate(networks[agent], bounds[agent], k + 1)
     report.binaries_after = PairModel(system, networks, i, j, target, bounds, **kwargs).n_binaries
+    if report.binaries_before < 0:  # nothing to tighten
+        report.binaries_before = report.binaries_after
     report.seconds = time.perf_counter() - t0
     return bounds, report

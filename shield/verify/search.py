@@ -46,6 +46,7 @@ from shield.certificate import offset_margin
 from shield.highs import new_highs
 from shield.network import ReLUNetwork
 from shield.verify.milp import LayerBounds, PairModel
+from shield.verify.pair_bounds import tighten_bounds
 from shield.verify.pieces import POLISH_MOVES, PieceSearch
 from shield.verify.rbpua import closed_loop_step, reaches_target, sample_states
 from shield.verify.uncertainty import Region
@@ -69,6 +70,8 @@ class DirectionOutcome:
     :param solution: the best point found (all columns of the model), shared with the other
         directions' MILPs; ``None`` if there is none (or for an implied direction).
     :param pid: the process that solved the MILP (``0``: no MILP, an implied direction).
+    :param sublevel: the MILP was the one over the direction's sublevel set
+        (:class:`DirectionSolver`).
     """
 
     status: str
@@ -78,21 +81,42 @@ class DirectionOutcome:
     witness: tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None
     solution: NDArray[np.float64] | None = None
     pid: int = 0
+    sublevel: bool = False
 
 
 SEED_SAMPLES = 20_000
 """Sampled states for the first starts of a step (:meth:`DirectionSolver.seed`)."""
+SUBLEVEL_LAYERS = (0,)
+"""The layers whose neurons :meth:`DirectionSolver.solve` re-bounds over a direction's sublevel
+set (the later layers follow by interval arithmetic)."""
+SUBLEVEL_SLACK = 1e-6
+"""The sublevel set of a direction is ``c . Δ <= v + SUBLEVEL_SLACK (1 + |v|)`` for a start of
+value ``v``: the start meets the model's rows only to HiGHS's tolerances, and the slack keeps a
+minimiser inside even if the start's value were that far below it."""
 
 
 class DirectionSolver:
     """One MILP model of a step, solved direction after direction with a pool of incumbents.
 
+    **Sublevel tightening.** A direction with a start of value ``v`` has its minimum in the
+    sublevel set ``c . Δ <= v'`` (``v'`` = ``v`` plus :data:`SUBLEVEL_SLACK`). Over that slice of
+    the feasible set, near its boundary in direction ``c``, the neurons have tighter bounds than
+    over the whole set: :meth:`solve` tightens the first layer's bounds by LPs over the slice
+    (:func:`~shield.verify.pair_bounds.tighten_bounds` with ``cutoff``, each bound a weak-duality
+    bound as in OBBT) and solves the MILP of the slice (the model with the row ``c . Δ <= v'``):
+    fewer binaries, a tighter relaxation, fewer nodes. Its MIP dual bound is a lower bound on
+    the minimum over the slice, which is the minimum over the set. When the slice's LP or MILP
+    is infeasible (the start was not feasible after all) or ends without an answer, the
+    direction is solved over the whole set, as without tightening.
+
     :param model: the (not relaxed) :class:`~shield.verify.milp.PairModel`.
     :param options: HiGHS options (gaps, time limit).
+    :param sublevel: tighten over each direction's sublevel set (above); ``False``: one model
+        for every direction, only its costs changed.
     """
 
-    def __init__(self, model: PairModel, options: dict[str, Any]) -> None:
-        self.model = model
+    def __init__(self, model: PairModel, options: dict[str, Any], sublevel: bool = True) -> None:
+        self.model, self.options, self.sublevel = model, dict(options), bool(sublevel)
         self.h = model.attach(new_highs(**options))
         self.cols = model.objective_columns().astype(np.int32)
         self.pool_rel: list[NDArray[np.float64]] = []  # p_j - p_i of each pool point
@@ -161,12 +185,13 @@ class DirectionSolver:
             self.add_start(point)
         return value
 
-    def _lp_bound(self, c: NDArray[np.float64]) -> float:
-        """The weak-duality bound of the LP just solved (a model without binaries: HiGHS reports
-        no MIP dual bound for an LP, and its objective value is a primal value, not a bound)."""
-        cost = np.zeros(self.model.n_col)
-        cost[self.cols] = self.model.direction_cost(c)
-        return self.model.lp_bound(cost, self.h.getSolution().row_dual)
+    @staticmethod
+    def _lp_bound(model: PairModel, h: highspy.Highs, c: NDArray[np.float64]) -> float:
+        """The weak-duality bound of the LP ``h`` just solved (a model without binaries: HiGHS
+        reports no MIP dual bound for an LP, and its objective value is a primal value)."""
+        cost = np.zeros(model.n_col)
+        cost[model.objective_columns()] = model.direction_cost(c)
+        return model.lp_bound(cost, h.getSolution().row_dual)
 
     def witness(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], list[NDArray]]:
         """The true joint state ``(N, nx)`` and measurement(s) of the model point ``x``."""
@@ -180,23 +205,41 @@ class DirectionSolver:
         self.pool_x.append(np.asarray(x, dtype=np.float64))
 
     def solve(self, c: NDArray[np.float64]) -> DirectionOutcome:
-        """Minimise ``c . (p_j - p_i)``; a feasible optimum joins the pool."""
-        h, model = self.h, self.model
+        """Minimise ``c . (p_j - p_i)`` (over its sublevel set when there is a start: the class
+        docstring); a feasible optimum joins the pool."""
         t0 = time.perf_counter()
-        h.changeColsCost(len(self.cols), self.cols, model.direction_cost(c))
         value, start = self.best_start(c)
         if start is not None:
             better, point = self.polish(start, c)
             if point is not None and better < value:
                 self.add_start(point)
-                start = point
+                start, value = point, better
+        if self.sublevel and start is not None and self.model.n_binaries:
+            outcome = self._solve_sublevel(c, value, start, t0)
+            if outcome is not None:
+                return outcome
+        return self._run(self.model, self.h, c, start, t0)
+
+    def _run(
+        self,
+        model: PairModel,
+        h: highspy.Highs,
+        c: NDArray[np.float64],
+        start: NDArray[np.float64] | None,
+        t0: float,
+    ) -> DirectionOutcome:
+        """One MILP of ``model`` (attached to ``h``) for ``c`` from ``start`` (a point of
+        ``model``); its solution, as a point of :attr:`model`, joins the pool."""
+        cols = model.objective_columns().astype(np.int32)
+        h.changeColsCost(len(cols), cols, model.direction_cost(c))
+        if start is not None:
             h.setSolution(len(start), np.arange(len(start), dtype=np.int32), start)
         h.run()
         ms = h.getModelStatus()
         info = h.getInfo()
         bound = float(info.mip_dual_bound)
         if model.n_binaries == 0:  # HiGHS solved an LP: it has no MIP dual bound
-            bound = self._lp_bound(c) if ms == _MS.kOptimal else -np.inf
+            bound = self._lp_bound(model, h, c) if ms == _MS.kOptimal else -np.inf
         witness = x = None
         if ms == _MS.kInfeasible:
             status = "infeasible"
@@ -204,14 +247,45 @@ class DirectionSolver:
             status = "optimal" if ms == _MS.kOptimal else "time_limit"
             if info.primal_solution_status == highspy.kSolutionStatusFeasible:
                 x = np.asarray(h.getSolution().col_value, dtype=np.float64)
-                self.add_start(x)
-                witness = self.witness(x)
+                if model is not self.model:  # a point of the slice's model: its piece's best
+                    x = self.pieces.solve(self.pieces.pattern(self._seen(model, x)), c)[1]
+                if x is not None:
+                    self.add_start(x)
+                    witness = self.witness(x)
         else:
             status = "error:" + h.modelStatusToString(ms)
         return DirectionOutcome(
             status, bound, time.perf_counter() - t0,
             int(info.mip_node_count), witness, x, os.getpid(),
         )  # fmt: skip
+
+    def _solve_sublevel(
+        self, c: NDArray[np.float64], value: float, start: NDArray[np.float64], t0: float
+    ) -> DirectionOutcome | None:
+        """The MILP over the sublevel set below ``value`` (class docstring); ``None`` when the
+        slice is found empty or its MILP ends otherwise than optimal or at the time limit."""
+        m = self.model
+        cutoff = (np.asarray(c, dtype=np.float64), value + SUBLEVEL_SLACK * (1.0 + abs(value)))
+        kw: dict[str, Any] = dict(next_state_in_domain=m.next_state_in_domain, region=m.region,
+                                  cutoff=cutoff)  # fmt: skip
+        bounds, report = tighten_bounds(m.system, m.networks, m.i, m.j, m.target, m.bounds,
+                                        layers=SUBLEVEL_LAYERS, **kw)  # fmt: skip
+        if report.infeasible:
+            return None
+        sub = PairModel(m.system, m.networks, m.i, m.j, m.target, bounds, **kw)
+        h = sub.attach(new_highs(**self.options))
+        pieces = PieceSearch(sub)
+        x0 = pieces.solve(pieces.pattern(self._seen(m, start)), c)[1] if sub.n_binaries else None
+        outcome = self._run(sub, h, c, x0, t0)
+        if outcome.status not in ("optimal", "time_limit"):
+            return None
+        outcome.sublevel = True
+        return outcome
+
+    @staticmethod
+    def _seen(model: PairModel, x: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """What the policies of ``i`` and ``j`` see at the model point ``x``."""
+        return [x[model.y[min(slot, len(model.y) - 1)]] for slot in range(2)]
 
 
 @dataclass
@@ -227,13 +301,14 @@ class StepSpec:
     region: Region | None
     next_state_in_domain: bool
     options: dict[str, Any]
+    sublevel: bool = True  # tighten over each direction's sublevel set (DirectionSolver)
 
     def solver(self) -> DirectionSolver:
         model = PairModel(
             self.system, self.networks, self.i, self.j, self.target, self.bounds,
             next_state_in_domain=self.next_state_in_domain, region=self.region,
         )  # fmt: skip
-        return DirectionSolver(model, self.options)
+        return DirectionSolver(model, self.options, sublevel=self.sublevel)
 
 
 IMPLIED_TOL = 1e-4
