@@ -73,14 +73,18 @@ def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np
         spent["tightening"] = 0.0
         return run_milp(self, model, h, direction, start, t0)
 
+    init = search.DirectionSolver.__init__
+
+    def init_as_asked(self, model, options, **_):
+        init(self, model, options, sublevel=sublevel)
+
     search.DirectionSolver._run, search.tighten_bounds = recording_run, timed_tighten
-    spec_sublevel = search.StepSpec.sublevel
-    search.StepSpec.sublevel = sublevel
+    search.DirectionSolver.__init__ = init_as_asked
     try:
         verify_pair(system, nets, 0, 1, np.asarray(c["directions"]), next_state_in_domain=True)
     finally:
         search.DirectionSolver._run, search.tighten_bounds = run_milp, tighten
-        search.StepSpec.sublevel = spec_sublevel
+        search.DirectionSolver.__init__ = init
     return files
 
 

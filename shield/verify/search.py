@@ -17,7 +17,8 @@ that bound, the bound is the offset, within ``IMPLIED_TOL`` of the optimum, and 
 (status ``"implied"``). To give as many directions as possible both neighbours first, the
 directions are solved in three passes over the angular order: every fourth, then the ones halfway
 between those, then the rest (each pass's directions start as soon as their two neighbours are
-done, so no process waits for a whole pass).
+done, so no process waits for a whole pass; of those ready, the one whose neighbours took
+longest goes first, so that a step ends on short MILPs).
 
 :class:`StepSearch` is this schedule as jobs: it hands out one direction at a time with the pool's
 best start for it, to be solved in this process (:meth:`StepSearch.run_here`) or by a worker
@@ -337,6 +338,7 @@ class _Schedule:
         K = len(order)
         phase = [0 if p % 4 == 0 else 1 if p % 2 == 0 else 2 for p in range(K)]
         self.pending = [order[p] for ph in (0, 1, 2) for p in range(K) if phase[p] == ph]
+        self.phase = {order[p]: phase[p] for p in range(K)}
         self.brackets: dict[int, tuple[int, int, float, float]] = {}
         for p in range(K):
             step = 2 if phase[p] == 1 else 1
@@ -352,12 +354,24 @@ class _Schedule:
         self.done: dict[int, DirectionOutcome] = {}
 
     def take_ready(self) -> int | None:
-        """Remove and return the first pending direction whose neighbours are done."""
+        """Remove and return a pending direction whose neighbours are done: of the first pass
+        that has one, the one whose two neighbours' MILPs took longest (the hardest directions
+        first, so that the last MILPs of a step, when workers run out of work, are short)."""
+        best, cost, phase = None, -1.0, None
         for n, k in enumerate(self.pending):
+            if phase is not None and self.phase[k] != phase:
+                break
             br = self.brackets.get(k)
-            if br is None or (br[0] in self.done and br[1] in self.done):
-                return self.pending.pop(n)
-        return None
+            if br is None:
+                if best is None:
+                    best = n  # nothing to compare it by: in order
+                    break
+                continue
+            if br[0] in self.done and br[1] in self.done:
+                c = self.done[br[0]].seconds + self.done[br[1]].seconds
+                if c > cost:
+                    best, cost, phase = n, c, self.phase[k]
+        return None if best is None else self.pending.pop(best)
 
     def implied(self, k: int, best_value: float, witness: Any) -> DirectionOutcome | None:
         """The implied outcome of direction ``k`` if the point of value ``best_value`` is within
