@@ -90,6 +90,16 @@ SEED_SAMPLES = 20_000
 SUBLEVEL_LAYERS = (0,)
 """The layers whose neurons :meth:`DirectionSolver.solve` re-bounds over a direction's sublevel
 set (the later layers follow by interval arithmetic)."""
+SUBLEVEL_MIN_BINARIES = 40
+"""Directions are solved over their sublevel sets only for models of more than this many
+binaries. The tightening costs two LPs per first-layer neuron and a new model, about what 15
+nodes cost, so it pays on hard MILPs only. Measured (``benchmarks/bench_sublevel.py`` and the
+same on policies trained with the soundness test's recipe, one process): the reference pairs
+(46 binaries) 0.89x and 0.91x the time of the whole set's MILPs; [16, 16] on ``rvo-pair-si``
+(70) 0.92x; [8, 8] on ``rvo-pair-si`` (34) 0.99x and on ``rvo-pair-di`` (35, 3-215 nodes a MILP)
+1.15x. Rules on the nodes of the process's last MILP (above 200 of a MILP over the whole set, or
+above 50 of any) sliced too few of the double integrator's directions (0.52x and 0.54x of
+e4bb68b's ``rebar verify`` against 0.46x slicing all)."""
 SUBLEVEL_SLACK = 1e-6
 """The sublevel set of a direction is ``c . Δ <= v + SUBLEVEL_SLACK (1 + |v|)`` for a start of
 value ``v``: the start meets the model's rows only to HiGHS's tolerances, and the slack keeps a
@@ -112,12 +122,21 @@ class DirectionSolver:
 
     :param model: the (not relaxed) :class:`~shield.verify.milp.PairModel`.
     :param options: HiGHS options (gaps, time limit).
-    :param sublevel: tighten over each direction's sublevel set (above); ``False``: one model
-        for every direction, only its costs changed.
+    :param sublevel: tighten over each direction's sublevel set (above) when the model has more
+        than ``sublevel_min_binaries`` binaries; ``False``: one model for every direction, only
+        its costs changed.
+    :param sublevel_min_binaries: :data:`SUBLEVEL_MIN_BINARIES`.
     """
 
-    def __init__(self, model: PairModel, options: dict[str, Any], sublevel: bool = True) -> None:
-        self.model, self.options, self.sublevel = model, dict(options), bool(sublevel)
+    def __init__(
+        self,
+        model: PairModel,
+        options: dict[str, Any],
+        sublevel: bool = True,
+        sublevel_min_binaries: int = SUBLEVEL_MIN_BINARIES,
+    ) -> None:
+        self.model, self.options = model, dict(options)
+        self.sublevel = bool(sublevel) and model.n_binaries > sublevel_min_binaries
         self.h = model.attach(new_highs(**options))
         self.cols = model.objective_columns().astype(np.int32)
         self.pool_rel: list[NDArray[np.float64]] = []  # p_j - p_i of each pool point
@@ -206,8 +225,8 @@ class DirectionSolver:
         self.pool_x.append(np.asarray(x, dtype=np.float64))
 
     def solve(self, c: NDArray[np.float64]) -> DirectionOutcome:
-        """Minimise ``c . (p_j - p_i)`` (over its sublevel set when there is a start: the class
-        docstring); a feasible optimum joins the pool."""
+        """Minimise ``c . (p_j - p_i)`` (over its sublevel set when there is a start and the
+        model is large: the class docstring); a feasible optimum joins the pool."""
         t0 = time.perf_counter()
         value, start = self.best_start(c)
         if start is not None:
@@ -215,11 +234,10 @@ class DirectionSolver:
             if point is not None and better < value:
                 self.add_start(point)
                 start, value = point, better
-        if self.sublevel and start is not None and self.model.n_binaries:
+        outcome = None
+        if self.sublevel and start is not None:
             outcome = self._solve_sublevel(c, value, start, t0)
-            if outcome is not None:
-                return outcome
-        return self._run(self.model, self.h, c, start, t0)
+        return outcome or self._run(self.model, self.h, c, start, t0)
 
     def _run(
         self,
