@@ -17,8 +17,8 @@ that bound, the bound is the offset, within ``IMPLIED_TOL`` of the optimum, and 
 (status ``"implied"``). To give as many directions as possible both neighbours first, the
 directions are solved in three passes over the angular order: every fourth, then the ones halfway
 between those, then the rest (each pass's directions start as soon as their two neighbours are
-done, so no process waits for a whole pass; of those ready, the one whose neighbours took
-longest goes first, so that a step ends on short MILPs).
+done, so no process waits for a whole pass; of those ready, the one whose neighbours needed the
+most nodes goes first, so that a step ends on short MILPs).
 
 :class:`StepSearch` is this schedule as jobs: it hands out one direction at a time with the pool's
 best start for it, to be solved in this process (:meth:`StepSearch.run_here`) or by a worker
@@ -373,9 +373,10 @@ class _Schedule:
 
     def take_ready(self) -> int | None:
         """Remove and return a pending direction whose neighbours are done: of the first pass
-        that has one, the one whose two neighbours' MILPs took longest (the hardest directions
-        first, so that the last MILPs of a step, when workers run out of work, are short)."""
-        best, cost, phase = None, -1.0, None
+        that has one, the one whose two neighbours' MILPs needed the most nodes (the hardest
+        directions first, so that the last MILPs of a step, when workers run out of work, are
+        short)."""
+        best, cost, phase = None, -np.inf, None
         for n, k in enumerate(self.pending):
             if phase is not None and self.phase[k] != phase:
                 break
@@ -386,7 +387,9 @@ class _Schedule:
                     break
                 continue
             if br[0] in self.done and br[1] in self.done:
-                c = self.done[br[0]].seconds + self.done[br[1]].seconds
+                # nodes, not seconds: the same order every run (serial runs give the same
+                # bits); an LP (no binaries) reports -1 nodes
+                c = max(self.done[br[0]].nodes, 0) + max(self.done[br[1]].nodes, 0)
                 if c > cost:
                     best, cost, phase = n, c, self.phase[k]
         return None if best is None else self.pending.pop(best)
