@@ -465,6 +465,9 @@ class StepSearch:
         while not (self.stopped or self.abandoned):
             k = self.schedule.take_ready()
             if k is None:
+                if not self.in_flight and self.schedule.pending:  # would wait forever
+                    raise RuntimeError("the direction schedule has pending directions but none "
+                                       "ready and none in flight")  # fmt: skip
                 return None
             value, start = solver.best_start(self.D[k])
             witness = None if start is None else solver.witness(start)
