@@ -41,6 +41,8 @@ class StepProfile:
         member found (the exact minimum lies between the offset and it); ``None`` otherwise.
     :param seconds_witnesses: seconds to check (and move into the target) the witnesses.
     :param processes: how many processes solved the step's MILPs (``0``: none, or not recorded).
+    :param sublevel: how many directions' MILPs were those of their sublevel set
+        (:class:`shield.verify.search.DirectionSolver`; the rest were over the whole set).
     """
 
     binaries: int = 0
@@ -54,6 +56,7 @@ class StepProfile:
     members_min: tuple[float | None, ...] | None = None
     seconds_witnesses: float = 0.0
     processes: int = 0
+    sublevel: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (``members_min`` only when present)."""
@@ -68,6 +71,7 @@ class StepProfile:
             "seconds_wall_milp": float(self.seconds_wall_milp),
             "seconds_witnesses": float(self.seconds_witnesses),
             "processes": int(self.processes),
+            "sublevel": int(self.sublevel),
         }
         if self.members_min is not None:
             out["members_min"] = [None if v is None else float(v) for v in self.members_min]
@@ -92,7 +96,8 @@ class StepProfile:
                         None if value is None
                         else tuple(None if v is None else float(v) for v in value)
                     )  # fmt: skip
-                elif f.name in ("binaries", "binaries_interval", "obbt_lps", "processes"):
+                elif f.name in ("binaries", "binaries_interval", "obbt_lps", "processes",
+                                "sublevel"):
                     kwargs[f.name] = int(value)
                 else:
                     kwargs[f.name] = float(value)

@@ -276,6 +276,7 @@ def _milp_step(
         seconds_obbt=t1 - t0, seconds_milp=tuple(seconds), nodes=tuple(nodes),
         seconds_wall_milp=t2 - t1, seconds_witnesses=t3 - t2,
         processes=len({o.pid for o in outcomes.values() if o.pid}),
+        sublevel=sum(bool(o.sublevel) for o in outcomes.values()),
     )  # fmt: skip
     step = StepResult(
         directions=D.copy(),

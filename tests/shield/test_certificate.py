@@ -168,3 +168,16 @@ def test_require_system_names_what_differs(setup):
     independent = make_scenario("rvo-pair-si", measurement="independent").system
     with pytest.raises(InputError, match="measurement model"):
         require_system(cert, independent)
+
+
+def test_profile_roundtrip_and_bad_counts():
+    """A step's profile survives its JSON form, the slice count included; a bad count names its
+    field (a profile proves nothing, but a certificate on disk is untrusted input)."""
+    from shield.certificate.entries import StepProfile
+
+    prof = StepProfile(binaries=46, nodes=(3, 0, 12), seconds_milp=(0.5, 0.0, 1.25), processes=2,
+                       sublevel=2)  # fmt: skip
+    assert StepProfile.from_dict(json.loads(json.dumps(prof.to_dict()))) == prof
+    assert StepProfile.from_dict({"binaries": 3}).sublevel == 0  # older certificates: not recorded
+    with pytest.raises(ValueError, match=r"profile\.sublevel"):
+        StepProfile.from_dict({"sublevel": "two"})
