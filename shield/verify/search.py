@@ -463,6 +463,8 @@ class StepSearch:
         """The next direction to solve and its start (``None``: nothing is ready now)."""
         solver = self.solver
         while not (self.stopped or self.abandoned):
+            if self._deciding():
+                return None  # the MILPs in flight decide whether the search gives up
             k = self.schedule.take_ready()
             if k is None:
                 if not self.in_flight and self.schedule.pending:  # would wait forever
@@ -477,6 +479,15 @@ class StepSearch:
                 return k, start
             self.deliver(k, implied, shared=False)
         return None
+
+    def _deciding(self) -> bool:
+        """A MILP stopped at its limit and the ones in flight could make ``give_up`` in a row:
+        hand out nothing until they report. Otherwise a worker freed by the first stopped MILP
+        starts another direction that the give-up then makes useless, and the step waits for it
+        (on ``vector-field-10``, a third MILP of 30 s: the step took 30 s longer)."""
+        if self.give_up is None or not self._timed_out or not self.in_flight:
+            return False
+        return self._timed_out + len(self.in_flight) >= self.give_up
 
     def deliver(self, k: int, outcome: DirectionOutcome, *, shared: bool = True) -> None:
         """Record direction ``k``'s outcome; ``shared``: its point joins the pool (an outcome of

@@ -13,7 +13,14 @@ from shield.verify.pair_bounds import interval_pair_bounds
 from shield.verify.rbpua import rbpua_samples
 from shield.verify.rebar import verify_pair
 from shield.verify.scheduler import drive_here, run_pair_jobs
-from shield.verify.search import IMPLIED_TOL, DirectionSolver, StepSearch, StepSpec, _Schedule
+from shield.verify.search import (
+    IMPLIED_TOL,
+    DirectionOutcome,
+    DirectionSolver,
+    StepSearch,
+    StepSpec,
+    _Schedule,
+)
 from shield.verify.uncertainty import Region, full_region, measurement_box, noise_radius
 
 from .test_encoding import _check_fixed_inputs, _random_nets
@@ -250,3 +257,35 @@ def test_polish_finds_true_members_no_worse_than_its_start():
         moved += better < value - 1e-9
         _assert_member(system, nets, model, x, better, c)
     assert moved >= 3  # it does find better points than the pool's
+
+
+@pytest.mark.parametrize("second", ["time_limit", "optimal"])
+def test_give_up_waits_for_the_milps_in_flight(second):
+    """With two MILPs in flight and ``give_up=2``, the first stopped at its limit holds back new
+    directions until the second reports: it either completes the give-up (no direction started
+    in between, none wasted) or resets the count (directions handed out again). Without
+    ``give_up`` nothing is held back."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _constant_nets(system, [(0.3, -0.2), (-0.5, 0.1)])
+    target = (system.collision.H, system.collision.d)
+    region = full_region(system, 0, 1, target)
+    bounds = interval_pair_bounds(system, nets, 0, 1, region)
+    spec = StepSpec(system, nets, 0, 1, target, bounds, region, False, {})
+    D = unit_directions(8)
+
+    def outcome(status):
+        return DirectionOutcome(status, -3.0, 1.0, 10, None)
+
+    search = StepSearch(spec, D, implied_tol=None, give_up=2)
+    k1, k2 = search.next_job()[0], search.next_job()[0]
+    search.deliver(k1, outcome("time_limit"))
+    assert search.next_job() is None and not search.done  # the second MILP decides
+    search.deliver(k2, outcome(second))
+    if second == "time_limit":
+        assert search.abandoned and search.done and search.next_job() is None
+    else:
+        assert not search.abandoned and search.next_job() is not None
+    free = StepSearch(spec, D, implied_tol=None)
+    k1, _ = free.next_job()[0], free.next_job()[0]
+    free.deliver(k1, outcome("time_limit"))
+    assert free.next_job() is not None
