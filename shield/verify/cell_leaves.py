@@ -76,10 +76,11 @@ class LeafLPs:
         self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()
         self.report = LeafReport()
 
-    def node_model(self, ci, cj, a: int, b: int, *, relax: bool = True) -> PairModel:
+    def node_model(self, ci, cj, a: int, b: int, *, relax: bool = True, cutoff=None) -> PairModel:
         """The pair model over node ``(a, b)`` (a superset of its states): its LP relaxation, or
         with ``relax=False`` the MILP (``ci``, ``cj``: the search's
-        :class:`~shield.verify.cell_boxes.AgentCells`).
+        :class:`~shield.verify.cell_boxes.AgentCells`; ``cutoff``: :class:`PairModel`'s, the
+        node's states with ``c . Δ <= v`` only).
 
         A cell bounds its agent's own measurement error, so the measured box of a policy's input
         is the cells' ``clip(s + e)`` on the components whose error a cell bounds and the whole
@@ -118,7 +119,7 @@ class LeafLPs:
                                                              np.maximum(lo, cl[0])))
                           for (lo, hi), (cl, ch) in zip(ib, lb, strict=True)]  # fmt: skip
         model = PairModel(system, self.networks, self.i, self.j, self.target, bounds,
-                          relax=relax, region=region)  # fmt: skip
+                          relax=relax, region=region, cutoff=cutoff)  # fmt: skip
         # the measured boxes (the bounds above hold only there): one measurement seen by both
         # policies, or the measurement of i then that of j (PairModel's order)
         for y, ag in zip(model.y, (self.i, self.j), strict=False):

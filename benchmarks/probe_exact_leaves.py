@@ -1,0 +1,183 @@
+"""What an exact search over cell pairs would cost on ``vector-field-10`` (issue 17, item 3).
+
+    .venv/bin/python benchmarks/probe_exact_leaves.py size [--widths 4,2,1,0.5] [--nodes 8]
+    .venv/bin/python benchmarks/probe_exact_leaves.py search [--width 2] [--directions 8]
+        [--which 0,3] [--leaf-seconds 1] [--lp] [--budget 600]
+
+Pair (0, 1) with the paper's [20, 20] policies. A *node* is a pair of cells of the two agents'
+own states (positions in a box of side ``width``, velocities and measurement errors whole); the
+pair MILP restricted to a node (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`: every
+other agent anywhere in X) has far fewer binaries than the whole pair's 88.
+
+* ``size``: random nodes per width: the node MILP's binaries and the seconds of one direction's
+  MILP (limit 5 s).
+* ``search``: a best-first search per direction over the cell search's first grid (no
+  refinement rounds): take the node of lowest bound; with ``--lp`` first raise it by the node's
+  LP bound; solve its MILP over ``c . Δ <= best member`` with a limit of ``--leaf-seconds``:
+  infeasible, the node cannot beat the member (its bound becomes the member's value); optimal,
+  its bound is exact (the MILP's point offered as a member, checked by the real policies);
+  stopped, keep the dual bound and split the node. Ends when the lowest bound is within 1e-3 of
+  the best member, or at ``--budget`` seconds. Prints MILPs, seconds and the gap left.
+
+A probe, not a verifier: it measures, and nothing it computes goes into a certificate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rebar_env import make_scenario, unit_directions
+from rebar_env.geometry import Polygon
+from shield.network import load_network
+from shield.verify import cells
+from shield.verify.cell_boxes import AgentCells
+from shield.verify.cell_leaves import LeafLPs
+from shield.verify.cell_members import Members
+from shield.verify.rebar import MIP_ABS_GAP, MIP_REL_GAP
+from shield.verify.search import DirectionSolver
+from shield.verify.uncertainty import noise_radius
+
+POLICIES = (Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "rebar-policies"
+            / "potential_field_10_agent_20")  # fmt: skip
+GAP = 1e-3
+
+
+def _setup():
+    system = make_scenario("vector-field-10").system
+    nets = [load_network(POLICIES / f"avoid_agent_{k}.npz") for k in range(1, 11)]
+    return system, nets, (system.collision.H, system.collision.d)
+
+
+def _options(seconds: float) -> dict:
+    return dict(mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, time_limit=seconds)
+
+
+def size(widths: list[float], n_nodes: int, seed: int = 0) -> None:
+    """Binaries and MILP seconds of random nodes per cell width."""
+    system, nets, target = _setup()
+    D = unit_directions(8)
+    leaves = LeafLPs(system, nets, 0, 1, target)
+    r = noise_radius(system)[:4]
+    rng = np.random.default_rng(seed)
+    for w in widths:
+        ci, cj = AgentCells(system, nets[0], 0, D), AgentCells(system, nets[1], 1, D)
+        rows = []
+        for _ in range(n_nodes):
+            p = rng.uniform(-10 + w, 10 - w, 2)
+            q = p + rng.uniform(-1.5, 1.5, 2)  # a partner close enough to collide
+            a, b = (cell.add(np.array([[*(x - w / 2), -1, -1, *-r]]),
+                             np.array([[*(x + w / 2), 1, 1, *r]]))[0]
+                    for cell, x in ((ci, p), (cj, q)))  # fmt: skip
+            model = leaves.node_model(ci, cj, a, b, relax=False)
+            t0 = time.perf_counter()
+            out = DirectionSolver(model, _options(5.0), sublevel=False).solve(D[rng.integers(8)])
+            rows.append((model.n_binaries, time.perf_counter() - t0, out.status))
+        b, s = [x[0] for x in rows], [x[1] for x in rows]
+        print(f"width {w}: binaries {min(b)}-{max(b)} (median {np.median(b):.1f}), MILP seconds "
+              f"median {np.median(s):.2f} (max {max(s):.2f}), "
+              f"{sum(x[2] == 'time_limit' for x in rows)} of {len(rows)} stopped at 5 s",
+              flush=True)  # fmt: skip
+
+
+def search(width: float, K: int, which: list[int], leaf_seconds: float, lp: bool,
+           budget: float) -> None:  # fmt: skip
+    """The best-first search of the module docstring, direction by direction."""
+    system, nets, target = _setup()
+    D = unit_directions(K)
+    store = {}
+    init = cells._PairNodes.__init__
+
+    def keep(self, *a, **k):  # read the search's node store
+        init(self, *a, **k)
+        store["nodes"] = self
+
+    cells._PairNodes.__init__ = keep
+    t0 = time.perf_counter()
+    try:
+        res = cells.cell_offsets(system, nets, 0, 1, D, target, max_rounds=0,
+                                 initial_width=width)  # fmt: skip
+    finally:
+        cells._PairNodes.__init__ = init
+    nodes = store["nodes"]
+    print(f"load {os.getloadavg()[0]:.1f}; grid of {width}: {nodes.n_alive} nodes in "
+          f"{time.perf_counter() - t0:.1f} s; gaps to the members "
+          f"{np.round(res.members_min - res.offsets, 3).tolist()}", flush=True)  # fmt: skip
+    leaves = LeafLPs(system, nets, 0, 1, target)
+    members = Members(system, nets, 0, 1, D, Polygon(*target))
+    members.value = res.members_min.copy()
+    for k in which:
+        c, t1 = D[k], time.perf_counter()
+        milps = lps = infeasible = stopped = 0
+        milp_seconds = 0.0
+        exact: set[int] = set()
+        while time.perf_counter() - t1 < budget:
+            lb, best = nodes.lb[:, k], members.value[k]
+            n = next((int(m) for m in np.argsort(lb) if int(m) not in exact), None)
+            if n is None or not np.isfinite(lb[n]) or lb[n] >= best - GAP:
+                break
+            a, b = int(nodes.pi[n]), int(nodes.pj[n])
+            if lp:
+                got = leaves.bound(nodes.ci, nodes.cj, a, b, D, np.array([k]))
+                lps += 1
+                if got is None:
+                    nodes.close(np.array([n]))
+                    infeasible += 1
+                    continue
+                if got[0] > lb[n]:
+                    nodes.lb[n, k] = got[0]
+                    if got[0] >= best - GAP:
+                        continue
+            cut = (c, best + 1e-6 * (1 + abs(best)))
+            model = leaves.node_model(nodes.ci, nodes.cj, a, b, relax=False, cutoff=cut)
+            tm = time.perf_counter()
+            out = DirectionSolver(model, _options(leaf_seconds), sublevel=False).solve(c)
+            milp_seconds += time.perf_counter() - tm
+            milps += 1
+            if out.status == "infeasible":  # nothing of the node lies below the member
+                nodes.lb[n, k] = max(nodes.lb[n, k], best)
+                infeasible += 1
+            elif out.status == "optimal":
+                nodes.lb[n, k] = max(nodes.lb[n, k], out.dual_bound)
+                exact.add(n)
+                if out.witness is not None:
+                    s, ys = out.witness
+                    members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
+            else:
+                nodes.lb[n, k] = max(nodes.lb[n, k], out.dual_bound)
+                stopped += 1
+                nodes.split(np.array([n]))
+        low = float(nodes.lb[:, k].min())
+        print(f"direction {k}: bound {low:.4f}, best member {members.value[k]:.4f}, gap "
+              f"{members.value[k] - low:.2e}; {milps} MILPs ({milp_seconds:.1f} s), {lps} LPs, "
+              f"{infeasible} nodes below the member none, {stopped} stopped and split; "
+              f"{time.perf_counter() - t1:.1f} s", flush=True)  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="mode", required=True)
+    a = sub.add_parser("size")
+    a.add_argument("--widths", default="4,2,1,0.5")
+    a.add_argument("--nodes", type=int, default=8)
+    b = sub.add_parser("search")
+    b.add_argument("--width", type=float, default=2.0)
+    b.add_argument("--directions", type=int, default=8)
+    b.add_argument("--which", default="0,3")
+    b.add_argument("--leaf-seconds", type=float, default=1.0)
+    b.add_argument("--lp", action="store_true")
+    b.add_argument("--budget", type=float, default=600.0)
+    args = ap.parse_args()
+    if args.mode == "size":
+        size([float(w) for w in args.widths.split(",")], args.nodes)
+    else:
+        search(args.width, args.directions, [int(k) for k in args.which.split(",")],
+               args.leaf_seconds, args.lp, args.budget)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
