@@ -15,7 +15,8 @@ other agent anywhere in X) has far fewer binaries than the whole pair's 88.
   refinement rounds): take the node of lowest bound; with ``--lp`` first raise it by the node's
   LP bound; solve its MILP over ``c . Δ <= best member`` with a limit of ``--leaf-seconds``:
   infeasible, the node cannot beat the member (its bound becomes the member's value); optimal,
-  its bound is exact (the MILP's point offered as a member, checked by the real policies);
+  its bound is exact (the MILP's point and the best point of its linear piece, kept 1e-5 inside
+  the target, offered as members: the real policies check them);
   stopped, keep the dual bound and split the node. Ends when the lowest bound is within 1e-3 of
   the best member, or at ``--budget`` seconds. Prints MILPs, seconds and the gap left.
 
@@ -37,7 +38,7 @@ from shield.network import load_network
 from shield.verify import cells
 from shield.verify.cell_boxes import AgentCells
 from shield.verify.cell_leaves import LeafLPs
-from shield.verify.cell_members import Members
+from shield.verify.cell_members import Members, member_pieces
 from shield.verify.rebar import MIP_ABS_GAP, MIP_REL_GAP
 from shield.verify.search import DirectionSolver
 from shield.verify.uncertainty import noise_radius
@@ -110,6 +111,7 @@ def search(width: float, K: int, which: list[int], leaf_seconds: float, lp: bool
     leaves = LeafLPs(system, nets, 0, 1, target)
     members = Members(system, nets, 0, 1, D, Polygon(*target))
     members.value = res.members_min.copy()
+    pieces = member_pieces(system, nets, 0, 1, target)
     for k in which:
         c, t1 = D[k], time.perf_counter()
         milps = lps = infeasible = stopped = 0
@@ -144,9 +146,18 @@ def search(width: float, K: int, which: list[int], leaf_seconds: float, lp: bool
             elif out.status == "optimal":
                 nodes.lb[n, k] = max(nodes.lb[n, k], out.dual_bound)
                 exact.add(n)
-                if out.witness is not None:
+                if out.witness is not None:  # the point, and its piece's best true member
                     s, ys = out.witness
                     members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
+                    if pieces is not None:
+                        y = ys[0].reshape(-1)
+                        x = pieces.polish(pieces.pattern([y, y]), c)[1]
+                        if x is not None:
+                            s = np.clip(x[pieces.model.s].reshape(1, *s.shape), system.x_low,
+                                        system.x_high)  # fmt: skip
+                            e = np.clip(x[pieces.model.y[0]].reshape(s.shape) - s, -system.eps,
+                                        system.eps)  # fmt: skip
+                            members.offer(s, e)
             else:
                 nodes.lb[n, k] = max(nodes.lb[n, k], out.dual_bound)
                 stopped += 1
