@@ -7,10 +7,12 @@ Each set is :data:`shield.verify.options.HIGHS_MIP_OPTIONS` with some options re
 HiGHS's default): ``current`` all of them, ``-pool`` without the cut-pool limit, ``-restart`` with
 restarts allowed, ``-pool-restart`` both (the options before the cut-pool limit), ``-nodecuts``
 with cut separation below the root, ``-rinsrens`` with the RINS and RENS heuristics,
-``defaults`` none of them. Every set solves the same 40 MILPs per pair
-(:func:`shield.verify.rebar.verify_pair`, the reference setup, ``--workers`` processes); the repeats
-are interleaved over the sets so a change of load hits all of them. Printed per case and set: the
-median seconds, the ratio to the first set, the branch-and-bound nodes and the largest
+``defaults`` none of them; ``+heur0`` adds ``mip_heuristic_effort=0`` (no primal heuristics:
+the pool's starts are the incumbents), ``+nopresolve`` turns presolve off. Every set solves the
+same 40 MILPs per pair (:func:`shield.verify.rebar.verify_pair`, the reference setup,
+``--workers`` processes); the repeats are interleaved over the sets so a change of load hits all
+of them. Printed per case and set: the median seconds, the ratio to the first set, the
+branch-and-bound nodes and the largest
 ``|offset - reference|`` (every set must reproduce the reference: options only change the
 search, the offsets are MIP dual bounds). The load average is printed before and after.
 """
@@ -47,9 +49,15 @@ DROPPED = {
     "defaults": tuple(options.HIGHS_MIP_OPTIONS),
 }
 """Option set name -> the options of ``HIGHS_MIP_OPTIONS`` it leaves at HiGHS's defaults."""
+ADDED: dict[str, dict] = {
+    "+heur0": {"mip_heuristic_effort": 0.0},
+    "+nopresolve": {"presolve": "off"},
+}
+"""Option set name -> options it adds to ``HIGHS_MIP_OPTIONS`` (every MILP, the slices' too)."""
+SETS = [*DROPPED, *ADDED]
 
 
-def _run(case: str, dropped: tuple[str, ...], workers: int, ref: dict) -> dict:
+def _run(case: str, set_name: str, workers: int, ref: dict) -> dict:
     name, scenario = CASES[case]
     c = ref["cases"][name]
     system = make_scenario(scenario).system
@@ -57,8 +65,9 @@ def _run(case: str, dropped: tuple[str, ...], workers: int, ref: dict) -> dict:
     D, ref_min = np.asarray(c["directions"]), np.asarray(c["min"])
     kept = dict(options.HIGHS_MIP_OPTIONS)
     try:
-        for key in dropped:
+        for key in DROPPED.get(set_name, ()):
             options.HIGHS_MIP_OPTIONS.pop(key)
+        options.HIGHS_MIP_OPTIONS.update(ADDED.get(set_name, {}))
         start = time.perf_counter()
         res = verify_pair(system, nets, 0, 1, D, next_state_in_domain=True, workers=workers)
         seconds = time.perf_counter() - start
@@ -78,7 +87,7 @@ def _run(case: str, dropped: tuple[str, ...], workers: int, ref: dict) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default="si,di", help="comma list of si, di")
-    p.add_argument("--sets", default=",".join(DROPPED), help="comma list of " + ", ".join(DROPPED))
+    p.add_argument("--sets", default=",".join(DROPPED), help="comma list of " + ", ".join(SETS))
     p.add_argument("--repeats", type=int, default=1, help="interleaved runs per set")
     p.add_argument("--workers", type=int, default=2, help="processes for one pair's MILPs")
     p.add_argument("--json", default=None, help="write the results here")
@@ -89,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         if name not in CASES:
             p.error(f"--cases: unknown case {name!r} (choose from {', '.join(CASES)})")
     for name in sets:
-        if name not in DROPPED:
-            p.error(f"--sets: unknown set {name!r} (choose from {', '.join(DROPPED)})")
+        if name not in SETS:
+            p.error(f"--sets: unknown set {name!r} (choose from {', '.join(SETS)})")
     ref = json.loads((SHARED / "rbpoa-reference.json").read_text())
     load_before = os.getloadavg()
     print(f"load average before: {tuple(round(x, 2) for x in load_before)}", flush=True)
@@ -98,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     for rep in range(args.repeats):
         for case in cases:
             for name in sets:
-                out = _run(case, DROPPED[name], args.workers, ref)
+                out = _run(case, name, args.workers, ref)
                 runs[case, name].append(out)
                 print(f"  repeat {rep} {case} {name}: {out['seconds']:.2f} s", flush=True)
     load_after = os.getloadavg()
@@ -109,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             rs = runs[case, name]
             med = statistics.median(r["seconds"] for r in rs)
             rows.append({
-                "case": case, "set": name, "dropped": list(DROPPED[name]),
+                "case": case, "set": name, "dropped": list(DROPPED.get(name, ())),
+                "added": ADDED.get(name, {}),
                 "seconds_median": round(med, 2), "ratio": round(med / base, 3),
                 "seconds_all": [round(r["seconds"], 2) for r in rs], "nodes": rs[0]["nodes"],
                 "max_abs_error_vs_reference": max(r["max_abs_error_vs_reference"] for r in rs),

@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/probe_exact_leaves.py size [--widths 4,2,1,0.5] [--nodes 8]
     .venv/bin/python benchmarks/probe_exact_leaves.py search [--width 2] [--directions 8]
         [--which 0,3] [--leaf-seconds 1] [--lp] [--budget 600]
+    .venv/bin/python benchmarks/probe_exact_leaves.py pieces [--width 1] [--nodes 6] [--cap 3000]
 
 Pair (0, 1) with the paper's [20, 20] policies. A *node* is a pair of cells of the two agents'
 own states (positions in a box of side ``width``, velocities and measurement errors whole); the
@@ -19,6 +20,9 @@ other agent anywhere in X) has far fewer binaries than the whole pair's 88.
   the target, offered as members: the real policies check them);
   stopped, keep the dual bound and split the node. Ends when the lowest bound is within 1e-3 of
   the best member, or at ``--budget`` seconds. Prints MILPs, seconds and the gap left.
+* ``pieces``: random non-empty nodes: how many linear pieces (activation patterns) of the node
+  model are feasible, by a depth-first search over the binaries with LP feasibility (at most
+  ``--cap`` LPs a node; ``+``: the cap was hit), the LPs and seconds it took.
 
 A probe, not a verifier: it measures, and nothing it computes goes into a certificate.
 """
@@ -169,6 +173,60 @@ def search(width: float, K: int, which: list[int], leaf_seconds: float, lp: bool
               f"{time.perf_counter() - t1:.1f} s", flush=True)  # fmt: skip
 
 
+def pieces(width: float, n_nodes: int, cap: int, seed: int = 1) -> None:
+    """Feasible linear pieces of random nodes (the module docstring's ``pieces``)."""
+    import highspy
+
+    from shield.highs import new_highs
+
+    system, nets, target = _setup()
+    D = unit_directions(8)
+    leaves = LeafLPs(system, nets, 0, 1, target)
+    r = noise_radius(system)[:4]
+    rng = np.random.default_rng(seed)
+    ok = highspy.HighsModelStatus.kOptimal
+    found = 0
+    while found < n_nodes:
+        ci, cj = AgentCells(system, nets[0], 0, D), AgentCells(system, nets[1], 1, D)
+        p = rng.uniform(-8, 8, 2)
+        q = p + rng.uniform(-2, 2, 2)
+        a, b = (cell.add(np.array([[*(x - width / 2), -1, -1, *-r]]),
+                         np.array([[*(x + width / 2), 1, 1, *r]]))[0]
+                for cell, x in ((ci, p), (cj, q)))  # fmt: skip
+        model = leaves.node_model(ci, cj, a, b, relax=False)
+        lp = model.to_highs_lp()
+        lp.integrality_ = []
+        h = new_highs()
+        h.passModel(lp)
+        binary = model.switches()[2].astype(np.int32)
+        h.run()
+        if h.getModelStatus() != ok:
+            continue  # an empty node
+        found += 1
+        t0, lps, feasible = time.perf_counter(), 0, 0
+        stack = [(np.zeros(len(binary)), np.ones(len(binary)))]
+        while stack and lps < cap:
+            lo, hi = stack.pop()
+            h.changeColsBounds(len(binary), binary, lo, hi)
+            h.run()
+            lps += 1
+            if h.getModelStatus() != ok:
+                continue
+            x = np.asarray(h.getSolution().col_value)[binary]
+            free = np.nonzero(lo != hi)[0]
+            if not len(free):
+                feasible += 1
+                continue
+            n = free[np.argmax(np.minimum(x[free], 1 - x[free]))]  # the most fractional
+            for v in (0.0, 1.0):
+                lo2, hi2 = lo.copy(), hi.copy()
+                lo2[n] = hi2[n] = v
+                stack.append((lo2, hi2))
+        t = time.perf_counter() - t0
+        print(f"node {found}: {len(binary)} binaries, {feasible}{'+' if stack else ''} feasible "
+              f"pieces, {lps} LPs, {t:.2f} s ({1000 * t / lps:.2f} ms an LP)", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="mode", required=True)
@@ -182,8 +240,14 @@ def main() -> None:
     b.add_argument("--leaf-seconds", type=float, default=1.0)
     b.add_argument("--lp", action="store_true")
     b.add_argument("--budget", type=float, default=600.0)
+    c = sub.add_parser("pieces")
+    c.add_argument("--width", type=float, default=1.0)
+    c.add_argument("--nodes", type=int, default=6)
+    c.add_argument("--cap", type=int, default=3000)
     args = ap.parse_args()
-    if args.mode == "size":
+    if args.mode == "pieces":
+        pieces(args.width, args.nodes, args.cap)
+    elif args.mode == "size":
         size([float(w) for w in args.widths.split(",")], args.nodes)
     else:
         search(args.width, args.directions, [int(k) for k in args.which.split(",")],
