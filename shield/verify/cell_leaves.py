@@ -76,7 +76,16 @@ class LeafLPs:
         self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()
         self.report = LeafReport()
 
-    def node_model(self, ci, cj, a: int, b: int, *, relax: bool = True, cutoff=None) -> PairModel:
+    def node_model(
+        self,
+        ci,
+        cj,
+        a: int,
+        b: int,
+        *,
+        relax: bool = True,
+        cutoff: tuple[NDArray[np.float64], float] | None = None,
+    ) -> PairModel:
         """The pair model over node ``(a, b)`` (a superset of its states): its LP relaxation, or
         with ``relax=False`` the MILP (``ci``, ``cj``: the search's
         :class:`~shield.verify.cell_boxes.AgentCells`; ``cutoff``: :class:`PairModel`'s, the

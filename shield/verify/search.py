@@ -428,7 +428,9 @@ class StepSearch:
         (:meth:`DirectionSolver.seed`): the MILPs that start before any other has finished.
     :param progress: called with ``1`` as each direction is settled.
     :param give_up: after this many MILPs in a row stopped by their time limit, hand out no more
-        directions (:attr:`abandoned`; the caller bounds the rest another way); ``None``: never.
+        directions (:attr:`abandoned`; the caller bounds the rest another way), and while the
+        MILPs in flight could complete such a row, hand out none until they report; ``None``:
+        never.
     """
 
     def __init__(
