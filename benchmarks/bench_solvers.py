@@ -1,6 +1,6 @@
 """The reference pairs' MILPs in other solvers: how much of the verifier's time is HiGHS.
 
-Usage: python benchmarks/bench_solvers.py [--cases si,di] [--json PATH]
+Usage: python benchmarks/bench_solvers.py [--cases si,di,vf] [--time-limit S] [--json PATH]
 
 Runs ``verify_pair`` on a reference pair in one process, twice: with each direction's MILP over
 the whole feasible set (``sublevel=False``: the MILPs of the previous verifier and of the
@@ -14,6 +14,12 @@ gurobipy's size-limited license covers these models), the solvers taking turns o
 Prints the seconds (the sliced rows include the tightening seconds), the nodes and the largest
 difference of the dual bounds from HiGHS's on the same MILPs. The verifier itself only uses
 HiGHS; this measures what another solver would change.
+
+The case ``vf`` is pair (0, 1) of ``vector-field-10`` with the paper's [20, 20] policies, 8
+directions, whose MILPs HiGHS does not close (docs/benchmarks.md): the verifier records them
+with a 1 s limit, and each solver then gets ``--time-limit`` seconds a MILP (default 120 for
+``vf``, none for the reference pairs). Its rows also give how many MILPs each solver closed and
+the largest gap ``objective - bound`` it left.
 """
 
 from __future__ import annotations
@@ -26,12 +32,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import highspy
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import shield.verify.search as search  # noqa: E402
+from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.highs import new_highs  # noqa: E402
 from shield.network import load_network  # noqa: E402
@@ -41,17 +49,31 @@ from shield.verify.rebar import verify_pair  # noqa: E402
 SHARED = ROOT.parent / "shared" / "reference"
 CASES = {"si": ("single_integrator_epoch19", "rvo-pair-si"),
          "di": ("double_integrator_epoch15", "rvo-pair-di")}  # fmt: skip
+VF_POLICIES = [SHARED / "rebar-policies" / "potential_field_10_agent_20" / f"avoid_agent_{k}.npz"
+               for k in range(1, 11)]  # fmt: skip
+VF_DIRECTIONS = 8
+VF_DEFAULT_SECONDS = 120.0
+
+
+def _case(case: str) -> tuple:
+    """``(system, networks, directions, verify_pair keywords)`` of a case."""
+    if case == "vf":
+        system = make_scenario("vector-field-10").system
+        nets = [load_network(p) for p in VF_POLICIES]
+        return system, nets, unit_directions(VF_DIRECTIONS), dict(time_limit=1.0)
+    ref = json.loads((SHARED / "rbpoa-reference.json").read_text())
+    name, scenario = CASES[case]
+    c = ref["cases"][name]
+    nets = [load_network(SHARED / p) for p in c["policies"]]
+    kw = dict(next_state_in_domain=True)
+    return make_scenario(scenario).system, nets, np.asarray(c["directions"]), kw
 
 
 def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np.ndarray, float]]:
     """Every MILP of the reference pair's step as ``(mps file, starting point, seconds spent
     tightening before it)``; ``sublevel``: as the verifier solves them (over each direction's
     sublevel set), else over the whole set."""
-    ref = json.loads((SHARED / "rbpoa-reference.json").read_text())
-    name, scenario = CASES[case]
-    c = ref["cases"][name]
-    system = make_scenario(scenario).system
-    nets = [load_network(SHARED / p) for p in c["policies"]]
+    system, nets, D, kw = _case(case)
     files: list[tuple[Path, np.ndarray, float]] = []
     run_milp, tighten = search.DirectionSolver._run, search.tighten_bounds
     spent = {"tightening": 0.0}
@@ -81,25 +103,31 @@ def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np
     search.DirectionSolver._run, search.tighten_bounds = recording_run, timed_tighten
     search.DirectionSolver.__init__ = init_as_asked
     try:
-        verify_pair(system, nets, 0, 1, np.asarray(c["directions"]), next_state_in_domain=True)
+        verify_pair(system, nets, 0, 1, D, **kw)
     finally:
         search.DirectionSolver._run, search.tighten_bounds = run_milp, tighten
         search.DirectionSolver.__init__ = init
     return files
 
 
-def solve_highs(path: Path, x: np.ndarray) -> tuple[float, int, float]:
-    h = new_highs(**HIGHS_MIP_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP)
+Solved = tuple[float, int, float, float]  # seconds, nodes, dual bound, objective (inf: none)
+
+
+def solve_highs(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
+    limit = {} if seconds is None else {"time_limit": seconds}
+    h = new_highs(**HIGHS_MIP_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, **limit)
     h.readModel(str(path))
     if len(x):
         h.setSolution(len(x), np.arange(len(x), dtype=np.int32), x)
     t = time.perf_counter()
     h.run()
     info = h.getInfo()
-    return time.perf_counter() - t, int(info.mip_node_count), float(info.mip_dual_bound)
+    found = info.primal_solution_status == highspy.kSolutionStatusFeasible
+    return (time.perf_counter() - t, int(info.mip_node_count), float(info.mip_dual_bound),
+            float(info.objective_function_value) if found else np.inf)  # fmt: skip
 
 
-def solve_scip(path: Path, x: np.ndarray) -> tuple[float, int, float]:
+def solve_scip(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
     import pyscipopt
 
     m = pyscipopt.Model()
@@ -108,6 +136,8 @@ def solve_scip(path: Path, x: np.ndarray) -> tuple[float, int, float]:
     m.setParam("limits/gap", MIP_REL_GAP)
     m.setParam("limits/absgap", MIP_ABS_GAP)
     m.setParam("parallel/maxnthreads", 1)
+    if seconds is not None:
+        m.setParam("limits/time", seconds)
     if len(x):
         sol = m.createSol()
         for v in m.getVars():
@@ -116,13 +146,15 @@ def solve_scip(path: Path, x: np.ndarray) -> tuple[float, int, float]:
         m.addSol(sol, free=True)
     t = time.perf_counter()
     m.optimize()
-    return time.perf_counter() - t, int(m.getNNodes()), float(m.getDualbound())
+    found = m.getNSols() > 0
+    return (time.perf_counter() - t, int(m.getNNodes()), float(m.getDualbound()),
+            float(m.getObjVal()) if found else np.inf)  # fmt: skip
 
 
 _GUROBI_ENV = None
 
 
-def solve_gurobi(path: Path, x: np.ndarray) -> tuple[float, int, float]:
+def solve_gurobi(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
     import gurobipy as gp
 
     global _GUROBI_ENV
@@ -134,13 +166,16 @@ def solve_gurobi(path: Path, x: np.ndarray) -> tuple[float, int, float]:
     m = gp.read(str(path), _GUROBI_ENV)
     m.setParam("MIPGap", MIP_REL_GAP)
     m.setParam("MIPGapAbs", MIP_ABS_GAP)
+    if seconds is not None:
+        m.setParam("TimeLimit", seconds)
     if len(x):
         for v in m.getVars():
             if v.VarName[1:].isdigit():  # HiGHS names columns c0, c1, ...
                 v.Start = x[int(v.VarName[1:])]
     t = time.perf_counter()
     m.optimize()
-    return time.perf_counter() - t, int(m.NodeCount), float(m.ObjBound)
+    return (time.perf_counter() - t, int(m.NodeCount), float(m.ObjBound),
+            float(m.ObjVal) if m.SolCount else np.inf)  # fmt: skip
 
 
 def _available() -> dict:
@@ -158,38 +193,49 @@ def _available() -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default="si,di", help="comma list of si, di")
+    p.add_argument("--cases", default="si,di", help="comma list of si, di, vf")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help=f"seconds a MILP per solver (default: none; {VF_DEFAULT_SECONDS:g} for vf)")
     p.add_argument("--json", default=None, help="write the figures here")
     args = p.parse_args(argv)
     solvers = _available()
     print(f"load average before: {os.getloadavg()}")
     results: dict = {}
     for case in args.cases.split(","):
+        limit = args.time_limit
+        if limit is None and case == "vf":
+            limit = VF_DEFAULT_SECONDS
         results[case] = {}
         for sets, sublevel in (("whole set", False), ("sublevel sets", True)):
             with tempfile.TemporaryDirectory() as tmp:
                 files = export_milps(case, Path(tmp), sublevel)
-                rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0}
-                        for name in solvers}  # fmt: skip
+                rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0, "closed": 0,
+                               "max_gap": 0.0} for name in solvers}  # fmt: skip
                 for k, (path, x, tightening) in enumerate(files):
                     names = list(solvers) if k % 2 == 0 else list(solvers)[::-1]  # take turns
                     bounds = {}
                     for name in names:
-                        seconds, nodes, bound = solvers[name](path, x)
-                        rows[name]["seconds"] += seconds + tightening
-                        rows[name]["nodes"] += nodes
+                        seconds, nodes, bound, objective = solvers[name](path, x, limit)
+                        r = rows[name]
+                        r["seconds"] += seconds + tightening
+                        r["nodes"] += nodes
+                        gap = objective - bound
+                        r["max_gap"] = max(r["max_gap"], gap)
+                        r["closed"] += int(gap <= MIP_ABS_GAP + MIP_REL_GAP * abs(objective))
                         bounds[name] = bound
                     for name in solvers:
                         diff = abs(bounds[name] - bounds["highs"])
                         rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
-            results[case][sets] = {"milps": len(files), **rows}
+            results[case][sets] = {"milps": len(files), "time_limit": limit, **rows}
             print(f"{case}, MILPs over the {sets}: {len(files)} (one thread each"
-                  f"{', seconds with the tightening before each' if sublevel else ''})")
+                  f"{', seconds with the tightening before each' if sublevel else ''}"
+                  f"{f', at most {limit:g} s each' if limit is not None else ''})")
             for name, r in rows.items():
                 ratio = r["seconds"] / results[case]["whole set"]["highs"]["seconds"]
                 print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS on the whole set)"
-                      f"  nodes {r['nodes']:>7}  "
-                      f"max |bound - HiGHS| {r['max_bound_diff']:.1e}")  # fmt: skip
+                      f"  nodes {r['nodes']:>7}  closed {r['closed']}/{len(files)}  largest gap "
+                      f"{r['max_gap']:.2e}  max |bound - HiGHS| "
+                      f"{r['max_bound_diff']:.1e}")  # fmt: skip
     print(f"load average after: {os.getloadavg()}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": os.uname().nodename,
