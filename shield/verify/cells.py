@@ -53,8 +53,10 @@ from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
 from shield.verify.cell_boxes import AgentCells, GrowingRows
+from shield.verify.cell_exact import ExactReport, close_directions
 from shield.verify.cell_leaves import LeafLPs, LeafReport
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
+from shield.verify.options import LEAF_SECONDS
 from shield.verify.rbpua import sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
@@ -82,6 +84,7 @@ class CellSearchResult:
     :param members: per direction, the best member found as ``(state, error)`` (``(N, nx)``
         each; ``None``: none found).
     :param leaves: what the LP phase on the deciding nodes did (``None``: it was off).
+    :param exact: what the search with exact leaves did (``None``: it was off).
     """
 
     offsets: NDArray[np.float64]
@@ -94,6 +97,7 @@ class CellSearchResult:
     stopped_by: str
     members: tuple[tuple[NDArray[np.float64], NDArray[np.float64]] | None, ...] = ()
     leaves: LeafReport | None = None
+    exact: ExactReport | None = None
 
 
 class _PairNodes:
@@ -230,6 +234,8 @@ def cell_offsets(
     lp_share: float = 0.5,
     lp_after: int = 0,
     lp_useful: bool = False,
+    exact_seconds: float | None = None,
+    leaf_seconds: float = LEAF_SECONDS,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -271,9 +277,15 @@ def cell_offsets(
     :param lp_after: see ``lp_leaves``.
     :param lp_useful: the LP phase bounds each chosen node in every direction where it can still
         beat a member (so that it can be pruned), not only in the ones it decides.
+    :param exact_seconds: after the refinement, per direction at most this many seconds of the
+        best-first search with exact leaves (:func:`shield.verify.cell_exact.close_directions`:
+        the pair's MILP over single nodes); ``None``: none. Its stop at ``gap`` is per direction.
+    :param leaf_seconds: seconds of each node's MILP there
+        (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
-        MILP per direction moves with the search.
+        MILP per direction moves with the search; with ``exact_seconds``, one per direction
+        closed by the exact search instead.
     """
     t0 = time.perf_counter()
     D = np.asarray(directions, dtype=np.float64)
@@ -304,7 +316,7 @@ def cell_offsets(
 
     def report(done: int) -> None:
         nonlocal reported
-        if progress is not None and done > reported:
+        if progress is not None and done > reported and exact_seconds is None:
             progress(done - reported)
             reported = done
 
@@ -356,6 +368,14 @@ def cell_offsets(
                 and np.all(pairs.upper - pairs.lb.min(axis=0) <= gap):
             stopped_by = "gap"
             break
+    exact = None
+    if exact_seconds is not None and pairs.n_alive:
+        if leaves is None:
+            leaves = LeafLPs(system, networks, i, j, (H, d))
+        exact = close_directions(pairs, leaves, members, pieces, float(exact_seconds),
+                                 leaf_seconds=leaf_seconds, gap=gap, progress=progress)  # fmt: skip
+        pairs.upper = np.minimum(pairs.upper, members.value)
+        stopped_by = "gap" if exact.closed == len(D) else "time_limit"
     report(len(D))
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
@@ -364,5 +384,5 @@ def cell_offsets(
     return CellSearchResult(
         offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
         rounds, time.perf_counter() - t0, stopped_by, best,
-        None if leaves is None else leaves.report,
+        None if leaves is None else leaves.report, exact,
     )  # fmt: skip

@@ -26,6 +26,8 @@ __all__ = [
     "AUTO_GIVE_UP",
     "AUTO_MILP_SECONDS",
     "CELLS_DEFAULT_SECONDS",
+    "LEAF_SECONDS",
+    "LEAVES_DEFAULT_SECONDS",
     "HIGHS_MIP_OPTIONS",
     "METHODS",
     "MIP_ABS_GAP",
@@ -61,13 +63,22 @@ effort, strong branching reliability (``mip_pscost_minreliable`` 0, 1 and 16 are
 and 12 within noise), symmetry detection, presolve, the LP age limit and the dual simplex edge
 weights.
 """
-METHODS = ("auto", "milp", "cells")
+METHODS = ("auto", "milp", "cells", "leaves")
 """``"milp"``: exact MILPs (offsets are MIP dual bounds); ``"cells"``: the cell bound; ``"auto"``:
 exact MILPs with a time limit, and where they stop there (:data:`AUTO_GIVE_UP` in a row), the
-step's cell bound too, the larger per direction (:func:`shield.verify.rebar.verify_pair`)."""
+step's cell bound too, the larger per direction; ``"leaves"``: the cell search's grid, then per
+direction a best-first search whose leaves are the pair's MILP over one node
+(:mod:`shield.verify.cell_exact`) (:func:`shield.verify.rebar.verify_pair`)."""
 CELLS_DEFAULT_SECONDS = 60.0
 """Seconds per step of ``method="cells"`` when no ``time_limit`` is given (and of the cell bound
 of ``method="auto"``)."""
+LEAF_SECONDS = 10.0
+"""``method="leaves"``: seconds of one node's MILP (:mod:`shield.verify.cell_exact`). On
+``vector-field-10`` leaves of 1 s stop and split so often that a direction takes 2-5x longer than
+with 4 s or 10 s, where almost none stops (docs/benchmarks.md)."""
+LEAVES_DEFAULT_SECONDS = 120.0
+"""Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On
+``vector-field-10`` with the paper's policies a direction closes to 1e-3 in about a minute."""
 AUTO_MILP_SECONDS = 30.0
 """``method="auto"``: seconds per MILP when no ``time_limit`` is given. The MILPs of the reference
 pairs take at most 3.6 s each; those of a ``vector-field-10`` pair of the paper's [20, 20]
@@ -94,8 +105,9 @@ class VerifyOptions:
     :param method: ``"auto"`` (the default: exact MILPs of at most ``time_limit`` seconds,
         default :data:`AUTO_MILP_SECONDS`, and the step's cell bound too when
         :data:`AUTO_GIVE_UP` of them in a row stop there), ``"milp"``
-        (exact, no time limit unless given) or ``"cells"`` (:mod:`shield.verify.cells`;
-        ``time_limit`` is then the seconds per step).
+        (exact, no time limit unless given), ``"cells"`` (:mod:`shield.verify.cells`;
+        ``time_limit`` is then the seconds per step) or ``"leaves"``
+        (:mod:`shield.verify.cell_exact`; ``time_limit`` is the seconds per direction).
     """
 
     steps: int = 1
@@ -140,6 +152,9 @@ class VerifyOptions:
         """The options :func:`shield.certificate.build_certificate` records beyond its own."""
         if self.method == "cells":  # the MILP's options play no part
             return {"method": "cells", "margin": CELL_MARGIN_RULE}
+        if self.method == "leaves":  # the node MILPs use the default gaps
+            return {"method": "leaves", "margin": CELL_MARGIN_RULE, "leaf_seconds": LEAF_SECONDS,
+                    "leaves_seconds": f"time limit, default {LEAVES_DEFAULT_SECONDS:g}"}
         out = {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
                "obbt": self.obbt, "method": self.method}  # fmt: skip
         if self.method == "auto":

@@ -59,6 +59,7 @@ from shield.verify.options import (
     AUTO_MILP_SECONDS,
     CELLS_DEFAULT_SECONDS,
     HIGHS_MIP_OPTIONS,
+    LEAVES_DEFAULT_SECONDS,
     METHODS,
     MIP_ABS_GAP,
     MIP_REL_GAP,
@@ -298,12 +299,20 @@ def cells_step(
     D: NDArray[np.float64],
     target: tuple[NDArray[np.float64], NDArray[np.float64]],
     seconds: float,
+    exact: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> StepResult:
     """One step by the cell verifier (:func:`shield.verify.cells.cell_offsets`), with its
     witnesses: a job of its own (:class:`shield.verify.scheduler.Call`); ``progress`` as in
-    :func:`~shield.verify.cells.cell_offsets`."""
-    res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds, progress=progress)
+    :func:`~shield.verify.cells.cell_offsets`. ``exact`` (``method="leaves"``): the grid only,
+    then ``seconds`` per direction of the search with exact leaves
+    (:mod:`shield.verify.cell_exact`); else ``seconds`` of refinement."""
+    if exact:
+        res = cell_offsets(system, networks, i, j, D, target, max_rounds=0, exact_seconds=seconds,
+                           progress=progress)  # fmt: skip
+    else:
+        res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds,
+                           progress=progress)  # fmt: skip
     K = len(D)
     timing = dict(seconds_milp=(res.seconds / K,) * K, seconds_wall_milp=res.seconds)
     if res.empty:
@@ -406,7 +415,11 @@ def verify_pair(
         (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
         sound but looser, for policies that mostly look at their own agent, such as the
         vector-field ones; ``time_limit`` is then the seconds per step, default
-        ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused).
+        ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused) or ``"leaves"`` (the cells'
+        grid, then per direction a best-first search over its nodes whose leaves are the pair's
+        MILP over one node, :mod:`shield.verify.cell_exact`: the cell bound raised until it is
+        within 1e-3 of a witness; ``time_limit`` is the seconds per direction, default
+        ``LEAVES_DEFAULT_SECONDS``; offsets are ``"cell_bound"``).
     :param auto_cells_seconds: ``method="auto"``: seconds of a step's cell bound (default: the
         directions times the MILP time limit, at most ``CELLS_DEFAULT_SECONDS``).
     :raises InputError: a bad input (naming the field).
@@ -472,10 +485,13 @@ def pair_job(
             if progress is not None:
                 progress(len(D))
             continue
-        if method == "cells":
-            seconds = CELLS_DEFAULT_SECONDS if time_limit is None else time_limit
-            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds),
-                             progress=progress, ticks=len(D))  # fmt: skip
+        if method in ("cells", "leaves"):
+            leaves = method == "leaves"
+            seconds = time_limit
+            if seconds is None:
+                seconds = LEAVES_DEFAULT_SECONDS if leaves else CELLS_DEFAULT_SECONDS
+            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds,
+                                          leaves), progress=progress, ticks=len(D))  # fmt: skip
         else:
             auto = method == "auto"
             res, gave_up = yield from _milp_step(

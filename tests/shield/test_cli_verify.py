@@ -66,6 +66,30 @@ def test_verify_method_cells(tmp_path, reference, capsys):
     assert far.certified.tolist() == [[True]] and near.certified.tolist() == [[False]]
 
 
+def test_verify_method_leaves(tmp_path, reference, capsys):
+    """``--method leaves`` (a second a direction here) writes a loadable certificate of
+    cell-bound offsets, each below its direction's witness, the options naming the method and
+    its leaf seconds."""
+    import numpy as np
+
+    pols = [str(REFERENCE / "rebar-policies/single_integrator" / f"avoid_agent_{k}_19.npz")
+            for k in (1, 2)]  # fmt: skip
+    out = tmp_path / "cert-leaves.json"
+    rc = main(["verify", "--scenario", "rvo-pair-si", "--policies", *pols, "--directions", "4",
+               "--method", "leaves", "--time-limit", "1", "--out", str(out), "--no-progress",
+               "--no-cache"])  # fmt: skip
+    assert rc == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if "(0, 1)" in line)
+    assert "cell bound" in row
+    cert = load_certificate(out)
+    assert cert.options["method"] == "leaves" and cert.options["leaf_seconds"] > 0
+    step = cert.entries[0].steps[0]
+    assert list(step.status) == ["cell_bound"] * 4
+    off = np.array(step.offsets, float)
+    assert all(w is not None for w in step.witnesses)
+    assert np.all(off <= np.array([w.value for w in step.witnesses]))
+
+
 def test_verify_reports_implied_directions(tmp_path, capsys):
     """Constant policies: most of 16 directions are implied by their neighbours; the table says
     so, and the certificate (validated on load) records them."""

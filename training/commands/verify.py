@@ -79,17 +79,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seconds per MILP (a stopped MILP still gives a sound, looser bound; default: "
         "30 with --method auto, none with milp); with --method cells, seconds per step "
-        "(default 60)",
+        "(default 60); with --method leaves, seconds per direction (default 120)",
     )
     parser.add_argument(
         "--method",
-        choices=("auto", "milp", "cells"),
+        choices=("auto", "milp", "cells", "leaves"),
         default="auto",
         help="auto (default): exact MILPs within --time-limit; when two in a row stop there, "
         "the step's cell bound too (at most 60 s), the larger per direction; milp: exact MILPs "
         "only; "
         "cells: sound cell bounds over each agent's own state and noise, fast and looser, for "
-        "policies that mostly look at their own agent (vector-field)",
+        "policies that mostly look at their own agent (vector-field); leaves: the cell bound "
+        "raised per direction by exact MILPs over single cell pairs until it is within 1e-3 of "
+        "a witness (vector-field-10 with the paper's policies: about a minute a direction)",
     )
     parser.add_argument(
         "--pairs",

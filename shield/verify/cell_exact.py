@@ -1,0 +1,183 @@
+"""Exact leaves for the cell search: per direction, a best-first search over the cell pairs whose
+leaves are the pair's MILP restricted to one node (``method="leaves"`` of
+:func:`shield.verify.rebar.verify_pair`).
+
+The cell bound of :mod:`shield.verify.cells` gives up the correlation between the two policies
+(each sees the partner anywhere), so on ``vector-field-10`` it stays 0.1-0.6 below the best
+member found, while the whole pair's MILP (88 binaries for the paper's [20, 20] policies) does
+not close in minutes with HiGHS. Over one node (both agents' own states in cells of side about
+1 m, every other agent anywhere in X) the same MILP has about 20 binaries and closes in a
+fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per direction
+``c``, :func:`close_directions` takes the open node of lowest bound and
+
+* raises its bound by the node's LP (:meth:`~shield.verify.cell_leaves.LeafLPs.bound`, shared by
+  all directions; infeasible: the node is closed for every direction);
+* solves its MILP over ``c . Δ <= v`` (``v`` the best member's value plus ``1e-6 (1 + |v|)``;
+  the whole node while no member is known), at most ``leaf_seconds``: *infeasible*, no state of
+  the node beats the member, so its bound becomes the member's value; *optimal*, its bound is
+  the MIP dual bound and the node is exact for ``c`` (the MILP's point and the best point of its
+  linear piece are offered as members: the real policies decide); *stopped*, its bound is the
+  dual bound and the node is split.
+
+A direction ends when every open node that is not exact lies within ``gap`` of the best member,
+or at its share of the time budget. Each step raises a node's bound to another sound bound only,
+so the offset, the smallest bound over the open nodes, is sound whenever the search stops;
+HiGHS's infeasibility is trusted as everywhere else in the verifier, and the MIP dual bound is
+what a MILP offset is. Nodes are named by their two cells (cell indices never change), so the
+exact ones survive the search's compaction and splits.
+
+Measured on pair (0, 1) of ``vector-field-10`` (paper's policies, 8 directions, one core,
+``benchmarks/probe_exact_leaves.py search --width 1 --lp --leaf-seconds 10``): directions 0 and
+3 close to 9.4e-4 and 1.6e-5 in 51 s and 65 s (141 and 64 MILPs, none stopped), against 134 s
+and more than 300 s with leaves of 1 s that split when they stop (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shield.verify.cell_leaves import LeafLPs
+from shield.verify.cell_members import Members
+from shield.verify.options import HIGHS_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, MIP_REL_GAP
+from shield.verify.pieces import PieceSearch
+from shield.verify.search import DirectionSolver
+
+__all__ = ["ExactReport", "close_directions"]
+
+CUTOFF_SLACK = 1e-6
+"""The node MILP keeps ``c . Δ <= v + 1e-6 (1 + |v|)`` below the best member's value ``v``."""
+
+
+@dataclass
+class ExactReport:
+    """What :func:`close_directions` did: MILPs solved, of which infeasible (the node cannot beat
+    the member), optimal (an exact leaf) and stopped (split); node LPs; directions closed to
+    ``gap``; seconds."""
+
+    milps: int = 0
+    infeasible: int = 0
+    exact: int = 0
+    stopped: int = 0
+    lps: int = 0
+    closed: int = 0
+    seconds: float = 0.0
+
+
+def close_directions(
+    pairs: Any,
+    leaves: LeafLPs,
+    members: Members,
+    pieces: PieceSearch | None,
+    seconds: float,
+    *,
+    leaf_seconds: float = LEAF_SECONDS,
+    gap: float = 1e-3,
+    progress: Callable[[int], Any] | None = None,
+) -> ExactReport:
+    """Raise the bounds of ``pairs`` (the open nodes of :func:`shield.verify.cells.cell_offsets`)
+    direction by direction until each offset is within ``gap`` of its best member (see the
+    module docstring).
+
+    :param pairs: the search's node store (``lb``, ``pi``, ``pj``, ``ci``, ``cj``, ``D``,
+        ``upper``, ``close``, ``split``, ``prune``).
+    :param leaves: the node LPs and models of the search.
+    :param members: the best true member per direction (new members are offered to it).
+    :param pieces: the pair's linear pieces (:func:`shield.verify.cell_members.member_pieces`)
+        to polish each exact leaf's point into a member; ``None``: offer the point only.
+    :param seconds: seconds per direction.
+    :param leaf_seconds: seconds of each node's MILP
+        (:data:`~shield.verify.options.LEAF_SECONDS`).
+    :param gap: a direction ends when no open node that is not exact lies more than this below
+        its best member.
+    :param progress: called with ``1`` after each direction.
+    """
+    report = ExactReport()
+    t_all = time.perf_counter()
+    D = pairs.D
+    system = members.system
+    for k in range(len(D)):
+        c, t0 = D[k], time.perf_counter()
+        exact: set[tuple[int, int]] = set()
+        while pairs.n_alive and time.perf_counter() - t0 < seconds:
+            lb, best = pairs.lb[:, k], float(members.value[k])
+            n = _lowest_open(lb, pairs.pi, pairs.pj, exact)
+            if n is None or not np.isfinite(lb[n]) or lb[n] >= best - gap:
+                break
+            a, b = int(pairs.pi[n]), int(pairs.pj[n])
+            got = leaves.bound(pairs.ci, pairs.cj, a, b, D, np.array([k]))
+            report.lps += 1
+            if got is None:  # no state of the node reaches the target
+                pairs.close(np.array([n]))
+                continue
+            if got[0] > lb[n]:
+                lb[n] = got[0]
+                if got[0] >= best - gap:
+                    continue
+            left = seconds - (time.perf_counter() - t0)
+            if left <= 0.0:
+                break
+            # no member yet: the node's whole MILP (infeasible then means the node is empty)
+            cut = (c, best + CUTOFF_SLACK * (1.0 + abs(best))) if np.isfinite(best) else None
+            model = leaves.node_model(pairs.ci, pairs.cj, a, b, relax=False, cutoff=cut)
+            options = {**HIGHS_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
+                       "time_limit": max(0.05, min(leaf_seconds, left))}  # fmt: skip
+            out = DirectionSolver(model, options, sublevel=False).solve(c)
+            report.milps += 1
+            if out.status == "infeasible":  # nothing of the node lies below the member
+                lb[n] = max(lb[n], best)
+                report.infeasible += 1
+            elif out.status == "optimal":
+                lb[n] = max(lb[n], out.dual_bound)
+                exact.add((a, b))
+                report.exact += 1
+                if out.witness is not None:
+                    _offer(members, pieces, system, out.witness, c)
+            else:  # stopped (its dual bound holds) or failed (nothing learnt): split
+                if out.status == "time_limit" and np.isfinite(out.dual_bound):
+                    lb[n] = max(lb[n], out.dual_bound)
+                report.stopped += 1
+                if not pairs.split(np.array([n])):
+                    exact.add((a, b))  # tiny cells: nothing more to do here
+        low = float(pairs.lb[:, k].min()) if pairs.n_alive else np.inf
+        report.closed += int(members.value[k] - low <= gap)
+        if np.any(members.value < pairs.upper):
+            pairs.upper = np.minimum(pairs.upper, members.value)
+            pairs.prune()
+        if progress is not None:
+            progress(1)
+    report.seconds = time.perf_counter() - t_all
+    return report
+
+
+def _lowest_open(
+    lb: NDArray[np.float64], pi: NDArray[np.int64], pj: NDArray[np.int64],
+    exact: set[tuple[int, int]],
+) -> int | None:  # fmt: skip
+    """The row of lowest ``lb`` whose node is not exact (``None``: all are)."""
+    if not exact:
+        return int(np.argmin(lb)) if len(lb) else None
+    for n in np.argsort(lb, kind="stable"):
+        if (int(pi[n]), int(pj[n])) not in exact:
+            return int(n)
+    return None
+
+
+def _offer(members: Members, pieces: PieceSearch | None, system: Any, witness: Any, c) -> None:
+    """Offer an exact leaf's point, and the best point of its linear piece, as members."""
+    s, ys = witness
+    members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
+    if pieces is None:
+        return
+    y = ys[0].reshape(-1)
+    x = pieces.polish(pieces.pattern([y, y]), c)[1]
+    if x is None:
+        return
+    s2 = np.clip(x[pieces.model.s].reshape(1, *s.shape), system.x_low, system.x_high)
+    e2 = np.clip(x[pieces.model.y[0]].reshape(s2.shape) - s2, -system.eps, system.eps)
+    members.offer(s2, e2)

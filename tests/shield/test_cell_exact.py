@@ -1,0 +1,69 @@
+"""``method="leaves"``: the cell search's nodes closed per direction by exact MILPs over single
+nodes (:mod:`shield.verify.cell_exact`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rebar_env.geometry import unit_directions
+from rebar_env.scenarios import make_scenario
+from shield.certificate import STATUS_CELL_BOUND
+from shield.network import ReLUNetwork
+from shield.verify.cells import cell_offsets
+from shield.verify.rbpua import rbpua_samples
+from shield.verify.rebar import verify_pair
+
+from .test_cells import vf_pair  # noqa: F401  (the fixture)
+from .test_search import _small_nets
+
+GAP = 1e-3
+
+
+def _own_agent_nets(seed: int, partner_scale: float = 0.1) -> list[ReLUNetwork]:
+    """Small random policies of a two-agent single integrator that mostly look at their own
+    agent (the first layer's weights on the partner's state scaled down), as the vector-field
+    policies do: the cells are tight enough that a direction closes in seconds."""
+    nets = []
+    for a, net in enumerate(_small_nets(np.random.default_rng(seed), 8)):
+        W0 = net.weights[0].copy()
+        W0[:, slice(4, 8) if a == 0 else slice(0, 4)] *= partner_scale
+        nets.append(ReLUNetwork((W0, *net.weights[1:]), net.biases))
+    return nets
+
+
+@pytest.mark.parametrize("seed", [5, 8])
+def test_leaves_close_to_the_exact_milp_offsets(seed):
+    """Small random policies, where the whole pair's MILP is exact: every offset of the search
+    with exact leaves lies below the MILP's minimum (sound, up to the two offsets' 1e-6
+    margins) and within the 1e-3 gap of it (the leaves close it), and each direction's witness,
+    a true member, lies at or above the MILP's minimum."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _own_agent_nets(seed)
+    D = unit_directions(8)
+    exact = np.array(verify_pair(system, nets, 0, 1, D, method="milp").steps[0].offsets)
+    step = verify_pair(system, nets, 0, 1, D, method="leaves", time_limit=60.0).steps[0]
+    assert step.status == [STATUS_CELL_BOUND] * len(D)
+    off = np.array(step.offsets)
+    assert np.all(off <= exact + 2e-6), off - exact
+    assert np.all(off >= exact - GAP - 1e-5), off - exact
+    witness = np.array([w.value for w in step.witnesses])
+    assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP + 1e-5)
+
+
+def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_member(vf_pair):  # noqa: F811
+    """The paper's ``vector-field-10`` policies, a few seconds a direction: the exact leaves
+    raise the grid's cell bound, and every sampled state that the real policies take into the
+    collision set still lies inside the RBPOA (falsification)."""
+    system, nets = vf_pair
+    D = unit_directions(8)
+    target = (system.collision.H, system.collision.d)
+    grid = cell_offsets(system, nets, 0, 1, D, target, max_rounds=0)
+    res = cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=4.0)
+    assert res.exact is not None and res.exact.milps > 0 and res.exact.exact > 0
+    assert np.all(res.offsets >= grid.offsets - 1e-12)
+    assert np.sum(res.offsets > grid.offsets + 0.05) >= 4, res.offsets - grid.offsets
+    assert np.all(res.members_min >= res.offsets)
+    pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(13))
+    assert len(pts) > 1_000
+    assert np.all(pts @ D.T >= res.offsets - 1e-9), np.min(pts @ D.T - res.offsets)
