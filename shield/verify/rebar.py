@@ -65,7 +65,7 @@ from shield.verify.options import (
     MIP_REL_GAP,
 )
 from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
-from shield.verify.scheduler import Call, PairJob, drive_here, run_pair_jobs
+from shield.verify.scheduler import Call, Calls, PairJob, drive_here, run_pair_jobs
 from shield.verify.search import StepSearch, StepSpec
 from shield.verify.uncertainty import Region, full_region
 from shield.verify.witnesses import member_witness, step_witnesses
@@ -331,6 +331,34 @@ def cells_step(
     )  # fmt: skip
 
 
+def _joined_parts(
+    system: MultiAgentSystem, i: int, j: int, D: NDArray[np.float64], parts: list[StepResult]
+) -> StepResult:
+    """``method="leaves"``: the step of the directions ``D`` from its parts' steps (contiguous
+    runs of ``D``, in order)."""
+    if all(p.empty for p in parts):
+        return _empty_step(D, nodes=(0,) * len(D))
+    if any(p.empty for p in parts):
+        raise VerificationError(
+            f"pair ({i}, {j}): one part of the directions found the set empty while another "
+            "found a member; no sound result"
+        )
+    offsets = [o for p in parts for o in p.offsets]
+    prof = [p.profile for p in parts]
+    profile = StepProfile(
+        seconds_milp=tuple(t for p in prof for t in p.seconds_milp),
+        nodes=tuple(n for p in prof for n in p.nodes),
+        seconds_wall_milp=max(p.seconds_wall_milp for p in prof),
+        members_min=tuple(m for p in prof for m in (p.members_min or ())),
+    )  # fmt: skip
+    return StepResult(
+        directions=D.copy(), offsets=offsets, empty=False,
+        status=[st for p in parts for st in p.status],
+        verified_safe=step_verified_safe(system.collision, D, offsets, False), profile=profile,
+        witnesses=[w for p in parts for w in p.witnesses],
+    )  # fmt: skip
+
+
 def _larger_bounds(
     system: MultiAgentSystem, i: int, j: int, milp: StepResult, cells: StepResult
 ) -> StepResult:
@@ -485,13 +513,18 @@ def pair_job(
             if progress is not None:
                 progress(len(D))
             continue
-        if method in ("cells", "leaves"):
-            leaves = method == "leaves"
-            seconds = time_limit
-            if seconds is None:
-                seconds = LEAVES_DEFAULT_SECONDS if leaves else CELLS_DEFAULT_SECONDS
-            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds,
-                                          leaves), progress=progress, ticks=len(D))  # fmt: skip
+        if method == "cells":
+            seconds = CELLS_DEFAULT_SECONDS if time_limit is None else time_limit
+            res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds),
+                             progress=progress, ticks=len(D))  # fmt: skip
+        elif method == "leaves":
+            # the directions in contiguous parts, one per worker (each part's search is its own)
+            seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else time_limit
+            parts = np.array_split(np.arange(len(D)), max(1, min(int(seeds), len(D))))
+            calls = tuple(Call(cells_step, (system, tuple(networks), i, j, D[ks], target, seconds,
+                                            True), progress=progress, ticks=len(ks))
+                          for ks in parts)  # fmt: skip
+            res = _joined_parts(system, i, j, D, (yield Calls(calls)))
         else:
             auto = method == "auto"
             res, gave_up = yield from _milp_step(

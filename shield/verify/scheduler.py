@@ -5,7 +5,9 @@ runs its light steps here and yields its heavy ones, each either
 
 * a :class:`Call` -- a function to run anywhere (the neuron bounds of a step: interval bounds and
   the LPs of the bound tightening; a whole step of the cell verifier), whose result is sent back
-  into the generator; or
+  into the generator;
+* a :class:`Calls` -- calls that may run at the same time (``method="leaves"``: a step's
+  directions in one part per worker), whose results are sent back as a list; or
 * a :class:`~shield.verify.search.StepSearch` -- the directions of one step, whose MILPs are
   jobs of their own.
 
@@ -44,7 +46,7 @@ from shield.errors import WorkerError
 from shield.verify.cache import verifier_source_hash
 from shield.verify.search import StepSearch
 
-__all__ = ["Call", "PairJob", "ScheduleStats", "drive_here", "run_pair_jobs"]
+__all__ = ["Call", "Calls", "PairJob", "ScheduleStats", "drive_here", "run_pair_jobs"]
 
 _POLL_SECONDS = 0.2
 _MAX_TRIES = 2
@@ -66,6 +68,14 @@ class Call:
     ticks: int = 0
 
 
+@dataclass(frozen=True)
+class Calls:
+    """Independent calls of one pair job: each is a job of its own (workers run them side by
+    side); the pair gets their results as a list, in order, when the last one is done."""
+
+    calls: tuple[Call, ...]
+
+
 def _call_here(call: Call) -> Any:
     """Run ``call`` in this process, its progress reported as it goes."""
     if call.progress is None:
@@ -84,10 +94,10 @@ def _call_here(call: Call) -> Any:
     return value
 
 
-PairJob = Generator["Call | StepSearch", Any, Any]
-"""A pair's verification: yields :class:`Call` and :class:`StepSearch` jobs, returns its result.
-A :class:`Call`'s result is sent back into it; after a :class:`StepSearch`, ``None`` (its outcomes
-are in the search)."""
+PairJob = Generator["Call | Calls | StepSearch", Any, Any]
+"""A pair's verification: yields :class:`Call`, :class:`Calls` and :class:`StepSearch` jobs,
+returns its result. A :class:`Call`'s result is sent back into it, a :class:`Calls`' list of
+results; after a :class:`StepSearch`, ``None`` (its outcomes are in the search)."""
 
 
 @dataclass
@@ -118,6 +128,8 @@ def drive_here(job: PairJob) -> Any:
             request = job.send(value)
             if isinstance(request, Call):
                 value = _call_here(request)
+            elif isinstance(request, Calls):
+                value = [_call_here(call) for call in request.calls]
             else:
                 request.run_here()
                 value = None
@@ -211,9 +223,11 @@ class _Pair:
 
     key: Hashable
     job: PairJob
-    request: Call | StepSearch | None = None
+    request: Call | Calls | StepSearch | None = None
     step: int = -1  # which request this is (a step's model key is (pair key, step))
     call_sent: bool = False
+    parts_sent: int = 0  # a Calls request: calls handed out, and the results back
+    parts: dict[int, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -225,6 +239,14 @@ class _Job:
     k: int | None  # the direction (None: a call)
     payload: tuple[Any, ...]  # call: (fn, args); MILP: (spec, c, start)
     tries: int = 0
+    part: int | None = None  # which call of a Calls request
+
+
+def _what(job: _Job) -> str:
+    """What a job computes, for error messages."""
+    if job.part is not None:
+        return f"part {job.part} of its directions"
+    return "its bounds" if job.k is None else f"direction {job.k}"
 
 
 class _Worker:
@@ -287,6 +309,7 @@ class _Scheduler:
                 return
             self._drop((pair.key, pair.step))
             pair.request, pair.step, pair.call_sent = request, pair.step + 1, False
+            pair.parts_sent, pair.parts = 0, {}
             if isinstance(request, StepSearch) and request.done:
                 value = None
                 continue
@@ -310,6 +333,13 @@ class _Scheduler:
                         pair.call_sent = True
                         return self._new_job(pair, None, (req.fn, req.args))
                     continue
+                if isinstance(req, Calls):
+                    if pair.parts_sent < len(req.calls):
+                        call = req.calls[pair.parts_sent]
+                        pair.parts_sent += 1
+                        return self._new_job(pair, None, (call.fn, call.args),
+                                             part=pair.parts_sent - 1)  # fmt: skip
+                    continue
                 assert isinstance(req, StepSearch)
                 nxt = req.next_job()
                 if nxt is not None:
@@ -325,9 +355,11 @@ class _Scheduler:
             self.active.append(pair)
             self._advance(pair, None)
 
-    def _new_job(self, pair: _Pair, k: int | None, payload: tuple[Any, ...]) -> int:
+    def _new_job(
+        self, pair: _Pair, k: int | None, payload: tuple[Any, ...], part: int | None = None
+    ) -> int:
         job_id = self.next_id
-        self.jobs[job_id] = _Job(pair, pair.step, k, payload)
+        self.jobs[job_id] = _Job(pair, pair.step, k, payload, part=part)
         self.next_id += 1
         return job_id
 
@@ -354,7 +386,8 @@ class _Scheduler:
             if job_id is None:
                 return
             job = self.jobs[job_id]
-            if self.start_here and job.k is None and not any(w.ready for w in self.workers):
+            here = job.k is None and isinstance(job.pair.request, Call)  # not a part of Calls
+            if self.start_here and here and not any(w.ready for w in self.workers):
                 call = job.pair.request
                 assert isinstance(call, Call)
                 self._finish(job_id, None, _call_here(call), reported=True)
@@ -372,6 +405,16 @@ class _Scheduler:
             self.stats.pids.add(pid)
             self.stats.jobs += 1
         pair = job.pair
+        if job.part is not None:
+            calls = pair.request
+            assert isinstance(calls, Calls) and job.step == pair.step
+            part = calls.calls[job.part]
+            if part.progress is not None:
+                part.progress(part.ticks)
+            pair.parts[job.part] = result
+            if len(pair.parts) == len(calls.calls):
+                self._advance(pair, [pair.parts[n] for n in range(len(calls.calls))])
+            return
         if job.k is None:
             call = pair.request
             if not reported and isinstance(call, Call) and call.progress is not None:
@@ -393,7 +436,7 @@ class _Scheduler:
             if w.job is not None:
                 job = self.jobs[w.job]
                 if job.tries >= _MAX_TRIES:
-                    what = "its bounds" if job.k is None else f"direction {job.k}"
+                    what = _what(job)
                     raise WorkerError(
                         f"pair {job.pair.key}, step {job.step}: {what} killed {job.tries} worker "
                         f"processes (last exit code {w.proc.exitcode}); the finished pairs are "
@@ -423,7 +466,7 @@ class _Scheduler:
                     if job_id is None:
                         raise err
                     job = self.jobs[job_id]
-                    what = "its bounds" if job.k is None else f"direction {job.k}"
+                    what = _what(job)
                     err.add_note(f"while computing {what} of pair {job.pair.key}, step "
                                  f"{job.step}, in worker {pid}:\n{tb}")  # fmt: skip
                     raise err

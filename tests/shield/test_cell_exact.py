@@ -12,7 +12,8 @@ from shield.certificate import STATUS_CELL_BOUND
 from shield.network import ReLUNetwork
 from shield.verify.cells import cell_offsets
 from shield.verify.rbpua import rbpua_samples
-from shield.verify.rebar import verify_pair
+from shield.verify.rebar import pair_job, verify_pair
+from shield.verify.scheduler import drive_here, run_pair_jobs
 
 from .test_cells import vf_pair  # noqa: F401  (the fixture)
 from .test_search import _small_nets
@@ -67,3 +68,21 @@ def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_memb
     pts = rbpua_samples(system, nets, 0, 1, 300_000, np.random.default_rng(13))
     assert len(pts) > 1_000
     assert np.all(pts @ D.T >= res.offsets - 1e-9), np.min(pts @ D.T - res.offsets)
+
+
+def test_leaves_use_every_worker_on_one_pair():
+    """One pair's directions go to the workers in parts (the scheduler's record: two processes
+    did the work), and the parts give the offsets the same parts give in this process."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _own_agent_nets(5)
+    D = unit_directions(8)
+    kw = dict(method="leaves", time_limit=60.0, seeds=2)
+
+    here = drive_here(pair_job(system, nets, 0, 1, D, **kw))
+    out: dict = {}
+    stats = run_pair_jobs([((0, 1), lambda: pair_job(system, nets, 0, 1, D, **kw))], 2,
+                          out.__setitem__, start_here=False)  # fmt: skip
+    assert stats.processes == 2 and stats.jobs == 2
+    assert out[(0, 1)].steps[0].offsets == here.steps[0].offsets
+    assert [w.value for w in out[(0, 1)].steps[0].witnesses] == [
+        w.value for w in here.steps[0].witnesses]
