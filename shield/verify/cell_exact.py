@@ -20,8 +20,13 @@ fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per
   dual bound and the node is split.
 
 A direction ends when every open node that is not exact lies within ``gap`` of the best member,
-or at its share of the time budget. Each step raises a node's bound to another sound bound only,
-so the offset, the smallest bound over the open nodes, is sound whenever the search stops;
+or at its share of the time budget. The directions go in :func:`direction_order` (the ends of
+the run, then halving), and before each one every node's bound is raised by what its two
+nearest done directions proved about it (:func:`implied_node_bounds`: a node that could not
+beat the member at 0 and 18 degrees rarely can at 9), so most nodes never need a MILP twice.
+
+Each step raises a node's bound to another sound bound only, so the offset, the smallest bound
+over the open nodes, is sound whenever the search stops;
 HiGHS's infeasibility is trusted as everywhere else in the verifier, and the MIP dual bound is
 what a MILP offset is. Nodes are named by their two cells (cell indices never change), so the
 exact ones survive the search's compaction and splits.
@@ -48,7 +53,7 @@ from shield.verify.options import HIGHS_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, 
 from shield.verify.pieces import PieceSearch
 from shield.verify.search import DirectionSolver
 
-__all__ = ["ExactReport", "close_directions"]
+__all__ = ["ExactReport", "close_directions", "direction_order", "implied_node_bounds"]
 
 CUTOFF_SLACK = 1e-6
 """The node MILP keeps ``c . Δ <= v + 1e-6 (1 + |v|)`` below the best member's value ``v``."""
@@ -58,7 +63,8 @@ CUTOFF_SLACK = 1e-6
 class ExactReport:
     """What :func:`close_directions` did: MILPs solved, of which infeasible (the node cannot beat
     the member), optimal (an exact leaf) and stopped (split); node LPs; directions closed to
-    ``gap``; seconds."""
+    ``gap``; (node, direction) bounds raised by the done neighbours
+    (:func:`implied_node_bounds`); seconds."""
 
     milps: int = 0
     infeasible: int = 0
@@ -66,6 +72,7 @@ class ExactReport:
     stopped: int = 0
     lps: int = 0
     closed: int = 0
+    implied: int = 0
     seconds: float = 0.0
 
 
@@ -101,9 +108,23 @@ def close_directions(
     t_all = time.perf_counter()
     D = pairs.D
     system = members.system
-    for k in range(len(D)):
+    angle = np.arctan2(D[:, 1], D[:, 0])
+    finished: list[int] = []
+    for k in direction_order(D):
         c, t0 = D[k], time.perf_counter()
         exact: set[tuple[int, int]] = set()
+        if finished and pairs.n_alive:  # what the done neighbours proved about each node
+            turn = (angle[finished] - angle[k] + np.pi) % (2 * np.pi) - np.pi
+            near = [finished[int(np.argmin(np.where(side, np.abs(turn), np.inf)))]
+                    for side in (turn > 0, turn < 0) if np.any(side)]  # fmt: skip
+            pi, pj = pairs.pi, pairs.pj
+            implied = implied_node_bounds(
+                pairs.cj.lo[pj, :2] - pairs.ci.hi[pi, :2],
+                pairs.cj.hi[pj, :2] - pairs.ci.lo[pi, :2],
+                c, [(D[m], pairs.lb[:, m]) for m in near],
+            )  # fmt: skip
+            report.implied += int(np.sum(implied > pairs.lb[:, k]))
+            pairs.lb[:, k] = np.maximum(pairs.lb[:, k], implied)
         while pairs.n_alive and time.perf_counter() - t0 < seconds:
             lb, best = pairs.lb[:, k], float(members.value[k])
             n = _lowest_open(lb, pairs.pi, pairs.pj, exact)
@@ -149,10 +170,105 @@ def close_directions(
         if np.any(members.value < pairs.upper):
             pairs.upper = np.minimum(pairs.upper, members.value)
             pairs.prune()
+        finished.append(k)
         if progress is not None:
             progress(1)
     report.seconds = time.perf_counter() - t_all
     return report
+
+
+def direction_order(D: NDArray[np.float64]) -> list[int]:
+    """The order in which :func:`close_directions` takes the directions ``D`` (an angular run,
+    as a step's part is): its two ends, then each gap's middle, halving, so that every later
+    direction lies between two done ones and inherits their node bounds
+    (:func:`implied_node_bounds`)."""
+    K = len(D)
+    if K <= 2:
+        return list(range(K))
+    order, gaps = [0, K - 1], [(0, K - 1)]
+    while gaps:
+        nxt = []
+        for a, b in gaps:
+            if b - a < 2:
+                continue
+            m = (a + b) // 2
+            order.append(m)
+            nxt += [(a, m), (m, b)]
+        gaps = nxt
+    return order
+
+
+def implied_node_bounds(
+    rel_lo: NDArray[np.float64],
+    rel_hi: NDArray[np.float64],
+    c: NDArray[np.float64],
+    done: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+) -> NDArray[np.float64]:
+    """Lower bounds on ``c . Δ`` over nodes from bounds already proved in other directions.
+
+    Every feasible ``Δ`` of node ``n`` lies in its box ``[rel_lo[n], rel_hi[n]]`` and satisfies
+    ``g . Δ >= v[n]`` for each ``(g, v)`` of ``done`` (the node's sound bound in direction ``g``).
+    Two bounds follow, and the larger is returned per node (``-inf``: none):
+
+    * per ``(g, v)``: the minimum of ``c . Δ`` over the box cut by ``g . Δ >= v``, at a vertex
+      of that polygon (a box corner on the kept side, or where the line crosses a box edge);
+      ``-inf`` where the cut leaves nothing (that node is left to the search);
+    * for two of them with ``c = α g_a + β g_b``, ``α, β >= 0``: ``α v_a + β v_b``.
+
+    Each is lowered by ``1e-9 (1 + |b|)`` for rounding.
+
+    :param rel_lo: ``(P, 2)`` lower corners of the nodes' boxes of ``Δ``.
+    :param rel_hi: ``(P, 2)`` upper corners.
+    :param c: the direction.
+    :param done: ``(g, v)`` pairs: a direction ``(2,)`` and ``(P,)`` bounds (``inf`` rows are
+        closed nodes and ``-inf`` rows carry nothing; both give ``-inf`` here).
+    """
+    P = len(rel_lo)
+    out = np.full(P, -np.inf)
+    corners = np.stack([np.stack([rel_lo[:, 0], rel_lo[:, 1]], 1),
+                        np.stack([rel_lo[:, 0], rel_hi[:, 1]], 1),
+                        np.stack([rel_hi[:, 0], rel_lo[:, 1]], 1),
+                        np.stack([rel_hi[:, 0], rel_hi[:, 1]], 1)], 1)  # fmt: skip
+    for g, v in done:
+        ok = np.isfinite(v)
+        if not np.any(ok):
+            continue
+        # the tests below err on the side of more candidates (points of the box slightly on
+        # the cut-off side): a minimum over more points of the box can only be lower
+        scale = 1.0 + np.abs(np.where(ok, v, 0.0)) + np.abs(corners).max(axis=(1, 2))
+        tol = 1e-9 * scale
+        cand = [np.where(corners[:, q] @ g >= v - tol, corners[:, q] @ c, np.inf)
+                for q in range(4)]  # fmt: skip
+        for axis in (0, 1):  # the line g . Δ = v on the edges Δ[axis] = lo or hi
+            other = 1 - axis
+            if abs(g[other]) < 1e-12:
+                continue
+            for edge in (rel_lo[:, axis], rel_hi[:, axis]):
+                with np.errstate(invalid="ignore"):
+                    t = (v - g[axis] * edge) / g[other]
+                inside = (t >= rel_lo[:, other] - tol) & (t <= rel_hi[:, other] + tol)
+                point = np.empty((P, 2))
+                point[:, axis] = edge
+                point[:, other] = np.clip(np.nan_to_num(t), rel_lo[:, other], rel_hi[:, other])
+                cand.append(np.where(inside, point @ c, np.inf))
+        low = np.min(np.stack(cand), axis=0)
+        with np.errstate(invalid="ignore"):
+            low = np.where(ok & np.isfinite(low), low - 1e-9 * (1.0 + np.abs(low)), -np.inf)
+        out = np.maximum(out, low)
+    for a in range(len(done)):
+        for b in range(a + 1, len(done)):
+            (ga, va), (gb, vb) = done[a], done[b]
+            M = np.array([ga, gb]).T
+            if abs(np.linalg.det(M)) < 1e-9:
+                continue
+            alpha, beta = np.linalg.solve(M, c)
+            if alpha < 0.0 or beta < 0.0:
+                continue
+            with np.errstate(invalid="ignore"):
+                comb = alpha * va + beta * vb
+                comb = np.where(np.isfinite(comb), comb - 1e-9 * (1.0 + np.abs(comb)), -np.inf)
+            out = np.maximum(out, comb)
+    return out
 
 
 def _lowest_open(

@@ -86,3 +86,41 @@ def test_leaves_use_every_worker_on_one_pair():
     assert out[(0, 1)].steps[0].offsets == here.steps[0].offsets
     assert [w.value for w in out[(0, 1)].steps[0].witnesses] == [
         w.value for w in here.steps[0].witnesses]
+
+
+def test_implied_node_bounds_hold_on_a_fine_grid_and_are_tight():
+    """Random boxes of Δ with bounds proved in two directions: the implied bound on a third lies
+    below ``c . Δ`` at every grid point of the box that keeps both bounds (sound), and within
+    the grid's resolution of their minimum (tight); closed (``inf``) and unbounded (``-inf``)
+    rows give ``-inf``."""
+    from shield.verify.cell_exact import direction_order, implied_node_bounds
+
+    rng = np.random.default_rng(0)
+    P, n = 40, 201
+    lo = rng.uniform(-3, 1, size=(P, 2))
+    hi = lo + rng.uniform(0.2, 2.0, size=(P, 2))
+    D = unit_directions(40)
+    ga, gb, c = D[3], D[5], D[4]
+    u = np.linspace(0.0, 1.0, n)
+    grid = lo[:, None, None, :] + (hi - lo)[:, None, None, :] * np.stack(
+        np.meshgrid(u, u, indexing="ij"), axis=-1)[None]
+    grid = grid.reshape(P, -1, 2)
+    # bounds that cut each box: a value between its min and max in that direction
+    qa, qb = rng.uniform(0, 0.9, P), rng.uniform(0, 0.9, P)
+    va = np.array([np.quantile(grid[p] @ ga, qa[p]) for p in range(P)])
+    vb = np.array([np.quantile(grid[p] @ gb, qb[p]) for p in range(P)])
+    va[0], vb[1] = np.inf, -np.inf  # a closed row and a row without a bound: those carry nothing
+    got = implied_node_bounds(lo, hi, c, [(ga, va), (gb, vb)])
+    keep = np.ones(grid.shape[:2], dtype=bool)
+    for g, v in ((ga, va), (gb, vb)):
+        keep &= ~np.isfinite(v)[:, None] | (grid @ g >= v[:, None])
+    values = np.where(keep, grid @ c, np.inf).min(axis=1)
+    assert np.all(got <= values + 1e-12), np.max(got - values)
+    step = np.max(hi - lo, axis=1) / (n - 1) * 2.0
+    assert np.all(got >= values - step), np.min(got - values)
+    assert np.all(got >= implied_node_bounds(lo, hi, c, [(ga, va)]))  # two bounds, no looser
+    for other in (D[0], D[20], D[25]):  # outside the cone of ga, gb: sound all the same
+        low = implied_node_bounds(lo, hi, other, [(ga, va), (gb, vb)])
+        assert np.all(low <= np.where(keep, grid @ other, np.inf).min(axis=1) + 1e-12)
+    assert np.all(implied_node_bounds(lo, hi, c, [(ga, np.full(P, np.inf))]) == -np.inf)
+    assert direction_order(D[:9]) == [0, 8, 4, 2, 6, 1, 3, 5, 7]
