@@ -12,7 +12,8 @@ the current folder's tree, and records the wall seconds of the whole command, th
 the processes each step's profile records. The case ``vf`` runs pair (0, 1) of
 ``vector-field-10`` with the paper's [20, 20] policies (``--pairs 0-1``, every other option at its
 default: ``--method auto``), whose MILPs stop at their time limit; it records the seconds, the
-RBPOA's area and the largest gap to a witness. The machine load is printed before and after.
+RBPOA's area and the largest gap to a witness. ``vf-leaves`` runs the same with ``--method
+leaves`` (exact leaves, 120 s a direction at most). The machine load is printed before and after.
 
 Under :mod:`bench_vs` with ``--this-script`` the same file runs in the baseline tree's folder, so
 the command timed there is the baseline's own ``rebar verify``.
@@ -55,14 +56,17 @@ def _verify(cmd: list[str]) -> float:
     return seconds
 
 
-def run_vf(folder: Path) -> dict:
-    """One ``rebar verify`` of pair (0, 1) of ``vector-field-10`` (paper's policies, defaults)."""
+def run_vf(folder: Path, method: str | None = None) -> dict:
+    """One ``rebar verify`` of pair (0, 1) of ``vector-field-10`` (paper's policies, defaults;
+    ``method``: ``--method`` given)."""
     from rebar_env.geometry import Polygon
 
     out = folder / "vf.json"
     cmd = [sys.executable, "-m", "training.cli", "verify", "--scenario", "vector-field-10",
            "--policies", *map(str, VF_POLICIES), "--pairs", "0-1", "--out", str(out),
            "--no-cache", "--no-progress"]  # fmt: skip
+    if method is not None:
+        cmd += ["--method", method]
     seconds = _verify(cmd)
     step = json.loads(out.read_text())["pairs"][0]["steps"][0]
     D = np.asarray(step["directions"], float)
@@ -83,6 +87,8 @@ def run_case(name: str, ref: dict, folder: Path) -> dict:
     """One ``rebar verify`` of case ``name`` in the current folder's tree."""
     if name == "vf":
         return run_vf(folder)
+    if name == "vf-leaves":
+        return run_vf(folder, "leaves")
     case, scenario = CASES[name]
     c = ref["cases"][case]
     out = folder / f"{name}.json"
@@ -108,7 +114,7 @@ def run_case(name: str, ref: dict, folder: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default="si,di", help="comma list of si, di")
+    p.add_argument("--cases", default="si,di", help="comma list of si, di, vf, vf-leaves")
     p.add_argument("--repeats", type=int, default=1, help="runs per case (the median is kept)")
     p.add_argument("--json", default=None, help="write the results here")
     a = p.parse_args(argv)
@@ -123,8 +129,8 @@ def main(argv: list[str] | None = None) -> int:
             row = runs[len(runs) // 2]
             row["seconds_all"] = [r["seconds"] for r in runs]
             results[name] = row
-            if name == "vf":
-                print(f"vf: rebar verify {row['seconds']:.2f} s (median of {a.repeats}), area "
+            if name.startswith("vf"):
+                print(f"{name}: rebar verify {row['seconds']:.2f} s (median of {a.repeats}), area "
                       f"{row['area']:.3f}, max gap to a witness {row['max_gap_to_witness']:.3f}",
                       flush=True)  # fmt: skip
                 continue
