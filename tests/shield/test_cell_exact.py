@@ -33,6 +33,7 @@ def _own_agent_nets(seed: int, partner_scale: float = 0.1) -> list[ReLUNetwork]:
     return nets
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [5, 8])
 def test_leaves_close_to_the_exact_milp_offsets(seed):
     """Small random policies, where the whole pair's MILP is exact: every offset of the search
@@ -52,6 +53,7 @@ def test_leaves_close_to_the_exact_milp_offsets(seed):
     assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP + 1e-5)
 
 
+@pytest.mark.slow
 def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_member(vf_pair):  # noqa: F811
     """The paper's ``vector-field-10`` policies, a few seconds a direction: the exact leaves
     raise the grid's cell bound, and every sampled state that the real policies take into the
@@ -70,6 +72,7 @@ def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_memb
     assert np.all(pts @ D.T >= res.offsets - 1e-9), np.min(pts @ D.T - res.offsets)
 
 
+@pytest.mark.slow
 def test_leaves_use_every_worker_on_one_pair():
     """One pair's directions go to the workers in parts (the scheduler's record: two processes
     did the work), and the parts give the offsets the same parts give in this process."""
