@@ -6,6 +6,7 @@ Rooms, from the ground up: :mod:`~shield.verify.uncertainty` (the noise model an
 bounds), :mod:`~shield.verify.pieces` and :mod:`~shield.verify.search` (the per-direction MILPs),
 :mod:`~shield.verify.cell_boxes`, :mod:`~shield.verify.cell_members`,
 :mod:`~shield.verify.cell_leaves` and :mod:`~shield.verify.cells` (``method="cells"``),
+:mod:`~shield.verify.cell_exact` (its exact leaves, ``method="leaves"``),
 :mod:`~shield.verify.rbpua` (sampled under-approximations), :mod:`~shield.verify.rebar` (one
 pair: :func:`verify_pair`), and the run:
 :mod:`~shield.verify.options`, :mod:`~shield.verify.inputs`, :mod:`~shield.verify.cache`,
