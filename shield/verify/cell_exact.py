@@ -157,8 +157,11 @@ def close_directions(
                 lb[n] = max(lb[n], out.dual_bound)
                 exact.add((a, b))
                 report.exact += 1
-                if out.witness is not None:
-                    _offer(members, pieces, system, out.witness, c)
+                if out.witness is not None:  # the point, and the best of its linear piece
+                    s, ys = out.witness
+                    members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
+                    if pieces is not None:
+                        members.polish_from(pieces, ys[0].reshape(-1), c)
             else:  # stopped (its dual bound holds) or failed (nothing learnt): split
                 if out.status == "time_limit" and np.isfinite(out.dual_bound):
                     lb[n] = max(lb[n], out.dual_bound)
@@ -283,17 +286,3 @@ def _lowest_open(
             return int(n)
     return None
 
-
-def _offer(members: Members, pieces: PieceSearch | None, system: Any, witness: Any, c) -> None:
-    """Offer an exact leaf's point, and the best point of its linear piece, as members."""
-    s, ys = witness
-    members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
-    if pieces is None:
-        return
-    y = ys[0].reshape(-1)
-    x = pieces.polish(pieces.pattern([y, y]), c)[1]
-    if x is None:
-        return
-    s2 = np.clip(x[pieces.model.s].reshape(1, *s.shape), system.x_low, system.x_high)
-    e2 = np.clip(x[pieces.model.y[0]].reshape(s2.shape) - s2, -system.eps, system.eps)
-    members.offer(s2, e2)

@@ -86,19 +86,24 @@ class Members:
         """From each direction's best member, :meth:`PieceSearch.polish` over the linear pieces
         of the two policies (a few LPs per direction); the points it finds are offered like any
         other state, so only those the real policies take into the target count."""
-        model, n = pieces.model, self.system.n_agents
         for k in range(len(self.D)):
-            if self.s[k] is None:
-                continue
-            y = self.system.clip_state(self.s[k] + self.e[k]).reshape(-1)
-            _, x = pieces.polish(pieces.pattern([y, y]), self.D[k])
-            if x is None:
-                continue
-            # the LP meets its bounds to its tolerance: put the point exactly into X and the
-            # noise box before it is checked (a member must be a true state of X)
-            s = np.clip(x[model.s].reshape(1, n, -1), self.system.x_low, self.system.x_high)
-            e = np.clip(x[model.y[0]].reshape(1, n, -1) - s, -self.system.eps, self.system.eps)
-            self.offer(s, e)
+            if self.s[k] is not None:
+                y = self.system.clip_state(self.s[k] + self.e[k]).reshape(-1)
+                self.polish_from(pieces, y, self.D[k])
+
+    def polish_from(self, pieces: PieceSearch, y: NDArray, c: NDArray) -> None:
+        """Offer the best point for direction ``c`` of the linear pieces reached by
+        :meth:`PieceSearch.polish` from the piece of measurement ``y`` (``(N * nx,)``, seen by
+        both policies)."""
+        _, x = pieces.polish(pieces.pattern([y, y]), c)
+        if x is None:
+            return
+        # the LP meets its bounds to its tolerance: put the point exactly into X and the noise
+        # box before it is checked (a member must be a true state of X)
+        n = self.system.n_agents
+        s = np.clip(x[pieces.model.s].reshape(1, n, -1), self.system.x_low, self.system.x_high)
+        e = np.clip(x[pieces.model.y[0]].reshape(1, n, -1) - s, -self.system.eps, self.system.eps)
+        self.offer(s, e)
 
     def search(self, rng: np.random.Generator, population: int = 32, iters: int = 25) -> None:
         """Local search from each direction's best member (directions without one are skipped)."""

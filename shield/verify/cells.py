@@ -314,9 +314,10 @@ def cell_offsets(
     rounds, stopped_by, reported = 0, "rounds", 0
     leaves = LeafLPs(system, networks, i, j, (H, d)) if lp_leaves else None
 
-    def report(done: int) -> None:
+    def report(done: int, exact_part: bool = False) -> None:
         nonlocal reported
-        if progress is not None and done > reported and exact_seconds is None:
+        # with the exact leaves the bar counts their directions, not the refinement's time
+        if progress is not None and done > reported and (exact_seconds is None or exact_part):
             progress(done - reported)
             reported = done
 
@@ -373,10 +374,11 @@ def cell_offsets(
         if leaves is None:
             leaves = LeafLPs(system, networks, i, j, (H, d))
         exact = close_directions(pairs, leaves, members, pieces, float(exact_seconds),
-                                 leaf_seconds=leaf_seconds, gap=gap, progress=progress)  # fmt: skip
+                                 leaf_seconds=leaf_seconds, gap=gap,
+                                 progress=lambda n: report(reported + n, True))  # fmt: skip
         pairs.upper = np.minimum(pairs.upper, members.value)
         stopped_by = "gap" if exact.closed == len(D) else "time_limit"
-    report(len(D))
+    report(len(D), True)
     empty = pairs.n_alive == 0
     offsets = np.full(len(D), np.inf) if empty else pairs.lb.min(axis=0)
     best = tuple(None if st is None else (st, er) for st, er in zip(members.s, members.e,

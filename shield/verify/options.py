@@ -77,8 +77,9 @@ LEAF_SECONDS = 10.0
 ``vector-field-10`` leaves of 1 s stop and split so often that a direction takes 2-5x longer than
 with 4 s or 10 s, where almost none stops (docs/benchmarks.md)."""
 LEAVES_DEFAULT_SECONDS = 120.0
-"""Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On
-``vector-field-10`` with the paper's policies a direction closes to 1e-3 in about a minute."""
+"""Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On pair (0, 1)
+of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 703
+core-seconds, 18 a direction on average (docs/benchmarks.md)."""
 AUTO_MILP_SECONDS = 30.0
 """``method="auto"``: seconds per MILP when no ``time_limit`` is given. The MILPs of the reference
 pairs take at most 3.6 s each; those of a ``vector-field-10`` pair of the paper's [20, 20]

@@ -44,7 +44,10 @@ def test_leaves_close_to_the_exact_milp_offsets(seed):
     nets = _own_agent_nets(seed)
     D = unit_directions(8)
     exact = np.array(verify_pair(system, nets, 0, 1, D, method="milp").steps[0].offsets)
-    step = verify_pair(system, nets, 0, 1, D, method="leaves", time_limit=60.0).steps[0]
+    ticks: list[int] = []
+    step = verify_pair(system, nets, 0, 1, D, method="leaves", time_limit=60.0,
+                       progress=ticks.append).steps[0]  # fmt: skip
+    assert sum(ticks) == len(D) and len(ticks) > 1  # the bar moves direction by direction
     assert step.status == [STATUS_CELL_BOUND] * len(D)
     off = np.array(step.offsets)
     assert np.all(off <= exact + 2e-6), off - exact

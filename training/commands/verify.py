@@ -91,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "cells: sound cell bounds over each agent's own state and noise, fast and looser, for "
         "policies that mostly look at their own agent (vector-field); leaves: the cell bound "
         "raised per direction by exact MILPs over single cell pairs until it is within 1e-3 of "
-        "a witness (vector-field-10 with the paper's policies: about a minute a direction)",
+        "a witness (a vector-field-10 pair of the paper's policies: about 7 minutes on 2 cores)",
     )
     parser.add_argument(
         "--pairs",
