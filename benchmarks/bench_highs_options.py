@@ -8,7 +8,9 @@ HiGHS's default): ``current`` all of them, ``-pool`` without the cut-pool limit,
 restarts allowed, ``-pool-restart`` both (the options before the cut-pool limit), ``-nodecuts``
 with cut separation below the root, ``-rinsrens`` with the RINS and RENS heuristics,
 ``defaults`` none of them; ``+heur0`` adds ``mip_heuristic_effort=0`` (no primal heuristics:
-the pool's starts are the incumbents), ``+nopresolve`` turns presolve off. Every set solves the
+the pool's starts are the incumbents), ``+nopresolve`` turns presolve off, ``+nofj-noac``
+turns off the feasibility jump heuristic and the analytic centre (an interior-point solve at the
+root). Every set solves the
 same 40 MILPs per pair (:func:`shield.verify.rebar.verify_pair`, the reference setup,
 ``--workers`` processes); the repeats are interleaved over the sets so a change of load hits all
 of them. Printed per case and set: the median seconds, the ratio to the first set, the
@@ -52,6 +54,7 @@ DROPPED = {
 ADDED: dict[str, dict] = {
     "+heur0": {"mip_heuristic_effort": 0.0},
     "+nopresolve": {"presolve": "off"},
+    "+nofj-noac": {"mip_heuristic_run_feasibility_jump": False, "mip_find_analytic_centre": False},
 }
 """Option set name -> options it adds to ``HIGHS_MIP_OPTIONS`` (every MILP, the slices' too)."""
 SETS = [*DROPPED, *ADDED]

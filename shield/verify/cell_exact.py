@@ -49,7 +49,7 @@ from numpy.typing import NDArray
 
 from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members
-from shield.verify.options import HIGHS_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, MIP_REL_GAP
+from shield.verify.options import LEAF_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, MIP_REL_GAP
 from shield.verify.pieces import PieceSearch
 from shield.verify.search import DirectionSolver
 
@@ -146,7 +146,7 @@ def close_directions(
             # no member yet: the node's whole MILP (infeasible then means the node is empty)
             cut = (c, best + CUTOFF_SLACK * (1.0 + abs(best))) if np.isfinite(best) else None
             model = leaves.node_model(pairs.ci, pairs.cj, a, b, relax=False, cutoff=cut)
-            options = {**HIGHS_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
+            options = {**LEAF_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
                        "time_limit": max(0.05, min(leaf_seconds, left))}  # fmt: skip
             out = DirectionSolver(model, options, sublevel=False).solve(c)
             report.milps += 1

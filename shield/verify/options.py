@@ -26,6 +26,7 @@ __all__ = [
     "AUTO_GIVE_UP",
     "AUTO_MILP_SECONDS",
     "CELLS_DEFAULT_SECONDS",
+    "LEAF_MIP_OPTIONS",
     "LEAF_SECONDS",
     "LEAVES_DEFAULT_SECONDS",
     "HIGHS_MIP_OPTIONS",
@@ -76,6 +77,19 @@ LEAF_SECONDS = 10.0
 """``method="leaves"``: seconds of one node's MILP (:mod:`shield.verify.cell_exact`). On
 ``vector-field-10`` leaves of 1 s stop and split so often that a direction takes 2-5x longer than
 with 4 s or 10 s, where almost none stops (docs/benchmarks.md)."""
+LEAF_MIP_OPTIONS: dict[str, Any] = {
+    **HIGHS_MIP_OPTIONS,
+    "mip_heuristic_run_feasibility_jump": False,
+    "mip_find_analytic_centre": False,
+}
+"""HiGHS options of the node MILPs of ``method="leaves"``: :data:`HIGHS_MIP_OPTIONS` without the
+feasibility jump heuristic and the analytic centre (an interior-point solve at the root). Almost
+every node MILP is cut off at the best member and proves that nothing of the node lies below it
+(infeasible at the root), so a primal heuristic has nothing to find. On 111 node MILPs of
+``vector-field-10`` pair (0, 1) (every 15th of a 20-direction part; the same statuses and dual
+bounds) they take 0.89-0.90x the seconds, in two interleaved rounds. On the reference pairs'
+MILPs the same two options give 0.99x and 0.98x (``bench_highs_options.py --sets
+current,+nofj-noac``), within noise, so the direction MILPs keep :data:`HIGHS_MIP_OPTIONS`."""
 LEAVES_DEFAULT_SECONDS = 120.0
 """Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On pair (0, 1)
 of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 703
