@@ -22,6 +22,7 @@ information: ``None``). Any other HiGHS status raises :class:`VerificationError`
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, field
@@ -331,11 +332,19 @@ def cells_step(
     )  # fmt: skip
 
 
+def leaves_part(*args: Any, progress: Callable[[int], Any] | None = None) -> tuple[int, StepResult]:
+    """``method="leaves"``: :func:`cells_step` with ``exact=True`` over one part of a step's
+    directions (``args`` as there, without ``exact``), with the id of the process that ran it."""
+    return os.getpid(), cells_step(*args, True, progress=progress)
+
+
 def _joined_parts(
-    system: MultiAgentSystem, i: int, j: int, D: NDArray[np.float64], parts: list[StepResult]
-) -> StepResult:
+    system: MultiAgentSystem, i: int, j: int, D: NDArray[np.float64],
+    done: list[tuple[int, StepResult]],
+) -> StepResult:  # fmt: skip
     """``method="leaves"``: the step of the directions ``D`` from its parts' steps (contiguous
-    runs of ``D``, in order)."""
+    runs of ``D``, in order, each with the process that solved its node MILPs)."""
+    parts = [p for _, p in done]
     if all(p.empty for p in parts):
         return _empty_step(D, nodes=(0,) * len(D))
     if any(p.empty for p in parts):
@@ -350,6 +359,7 @@ def _joined_parts(
         nodes=tuple(n for p in prof for n in p.nodes),
         seconds_wall_milp=max(p.seconds_wall_milp for p in prof),
         members_min=tuple(m for p in prof for m in (p.members_min or ())),
+        processes=len({pid for pid, _ in done}),
     )  # fmt: skip
     return StepResult(
         directions=D.copy(), offsets=offsets, empty=False,
@@ -521,8 +531,8 @@ def pair_job(
             # the directions in contiguous parts, one per worker (each part's search is its own)
             seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else time_limit
             parts = np.array_split(np.arange(len(D)), max(1, min(int(seeds), len(D))))
-            calls = tuple(Call(cells_step, (system, tuple(networks), i, j, D[ks], target, seconds,
-                                            True), progress=progress, ticks=len(ks))
+            calls = tuple(Call(leaves_part, (system, tuple(networks), i, j, D[ks], target,
+                                             seconds), progress=progress, ticks=len(ks))
                           for ks in parts)  # fmt: skip
             res = _joined_parts(system, i, j, D, (yield Calls(calls)))
         else:

@@ -78,7 +78,8 @@ def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_memb
 @pytest.mark.slow
 def test_leaves_use_every_worker_on_one_pair():
     """One pair's directions go to the workers in parts (the scheduler's record: two processes
-    did the work), and the parts give the offsets the same parts give in this process."""
+    did the work; the step's profile says so too, and one when run here), and the parts give the
+    offsets the same parts give in this process."""
     system = make_scenario("rvo-pair-si").system
     nets = _own_agent_nets(5)
     D = unit_directions(8)
@@ -89,6 +90,8 @@ def test_leaves_use_every_worker_on_one_pair():
     stats = run_pair_jobs([((0, 1), lambda: pair_job(system, nets, 0, 1, D, **kw))], 2,
                           out.__setitem__, start_here=False)  # fmt: skip
     assert stats.processes == 2 and stats.jobs == 2
+    assert out[(0, 1)].steps[0].profile.processes == 2
+    assert here.steps[0].profile.processes == 1
     assert out[(0, 1)].steps[0].offsets == here.steps[0].offsets
     assert [w.value for w in out[(0, 1)].steps[0].witnesses] == [
         w.value for w in here.steps[0].witnesses]
