@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/probe_exact_leaves.py search [--width 2] [--directions 8]
         [--which 0,3] [--leaf-seconds 1] [--lp] [--budget 600]
     .venv/bin/python benchmarks/probe_exact_leaves.py pieces [--width 1] [--nodes 6] [--cap 3000]
+    .venv/bin/python benchmarks/probe_exact_leaves.py milps [--part 20:40] [--every 15]
+        [--rounds 2]
 
 Pair (0, 1) with the paper's [20, 20] policies. A *node* is a pair of cells of the two agents'
 own states (positions in a box of side ``width``, velocities and measurement errors whole); the
@@ -23,6 +25,14 @@ other agent anywhere in X) has far fewer binaries than the whole pair's 88.
 * ``pieces``: random non-empty nodes: how many linear pieces (activation patterns) of the node
   model are feasible, by a depth-first search over the binaries with LP feasibility (at most
   ``--cap`` LPs a node; ``+``: the cap was hit), the LPs and seconds it took.
+
+* ``milps``: one part of ``--method leaves`` as a worker runs it (directions ``--part`` of 40,
+  :func:`shield.verify.cells.cell_offsets` with exact leaves and the verifier's options): the
+  node MILPs per direction, where their seconds go (building the model, HiGHS), their statuses
+  and branch-and-bound nodes; then every ``--every``-th node MILP, kept as it was solved, is
+  solved again under each HiGHS option set of ``OPTION_SETS`` in turn (``--rounds`` rounds, the
+  order alternating), with the ratio of the seconds per round and whether statuses and dual
+  bounds agree.
 
 A probe, not a verifier: it measures, and nothing it computes goes into a certificate.
 """
@@ -227,6 +237,92 @@ def pieces(width: float, n_nodes: int, cap: int, seed: int = 1) -> None:
               f"pieces, {lps} LPs, {t:.2f} s ({1000 * t / lps:.2f} ms an LP)", flush=True)
 
 
+OPTION_SETS = {
+    "leaves": {},
+    "+feasibility-jump+analytic-centre": {"mip_heuristic_run_feasibility_jump": True,
+                                          "mip_find_analytic_centre": True},
+    "+heuristic-effort-0": {"mip_heuristic_effort": 0.0},
+}
+"""``milps``: option sets over :data:`shield.verify.options.LEAF_MIP_OPTIONS` (the first is it)."""
+
+
+def milps(part: tuple[int, int], every: int, rounds: int) -> None:
+    """The node MILPs of one part of ``--method leaves`` (the module docstring's ``milps``)."""
+    import highspy
+
+    from shield.highs import new_highs
+    from shield.verify import cell_exact
+    from shield.verify.options import LEAF_MIP_OPTIONS
+
+    system, nets, target = _setup()
+    D = unit_directions(40)[part[0]:part[1]]
+    rows, kept, solved = [], [], [0]
+    base = cell_exact.DirectionSolver
+    node_model = LeafLPs.node_model
+
+    def timed_model(self, *a, **k):
+        t = time.perf_counter()
+        model = node_model(self, *a, **k)
+        rows.append({"build": time.perf_counter() - t})
+        return model
+
+    class Timed(base):  # the verifier's own solver, timed and sampled
+        def solve(self, c):
+            t = time.perf_counter()
+            out = super().solve(c)
+            row = rows[-1]
+            row.update(run=time.perf_counter() - t, status=out.status, nodes=out.nodes,
+                       angle=round(float(np.degrees(np.arctan2(c[1], c[0]))) % 360))
+            solved[0] += 1
+            if solved[0] % every == 0:
+                kept.append((self.h.getLp(), out.status))
+            return out
+
+    cell_exact.DirectionSolver, LeafLPs.node_model = Timed, timed_model
+    t0 = time.perf_counter()
+    try:
+        res = cells.cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=120.0)
+    finally:
+        cell_exact.DirectionSolver, LeafLPs.node_model = base, node_model
+    rows = [r for r in rows if "run" in r]
+    print(f"load {os.getloadavg()[0]:.1f}; part {part}: {time.perf_counter() - t0:.1f} s, "
+          f"{len(rows)} node MILPs, largest gap {np.max(res.members_min - res.offsets):.2e}")
+    per = {}
+    for r in rows:
+        per[r["angle"]] = per.get(r["angle"], 0) + 1
+    print("MILPs per direction (degrees: count):", per)
+    for st in sorted({r["status"] for r in rows}):
+        sel = [r for r in rows if r["status"] == st]
+        print(f"  {st}: {len(sel)}, build median {np.median([r['build'] for r in sel]):.4f} s, "
+              f"HiGHS median {np.median([r['run'] for r in sel]):.3f} s, "
+              f"sum {sum(r['run'] for r in sel):.1f} s, B&B nodes median "
+              f"{np.median([r['nodes'] for r in sel]):.0f}")  # fmt: skip
+    options = {**LEAF_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
+               "time_limit": 10.0}  # fmt: skip
+    names = list(OPTION_SETS)
+    sec = {n: np.zeros((rounds, len(kept))) for n in names}
+    out = {n: [] for n in names}
+    for rnd in range(rounds):
+        for m, (lp, _) in enumerate(kept):
+            for n in names if (m + rnd) % 2 == 0 else names[::-1]:
+                h = new_highs(**{**options, **OPTION_SETS[n]})
+                h.passModel(lp)
+                t = time.perf_counter()
+                h.run()
+                sec[n][rnd, m] = time.perf_counter() - t
+                if rnd == 0:
+                    out[n].append((h.getModelStatus(), h.getInfo().mip_dual_bound))
+    ok = highspy.HighsModelStatus.kInfeasible
+    print(f"{len(kept)} node MILPs ({sum(o[0] == ok for o in out[names[0]])} infeasible) under "
+          f"each option set, {rounds} rounds; ratio of the seconds per round:")
+    for n in names:
+        same = sum(a[0] == b[0] and (a[0] == ok or abs(a[1] - b[1]) <= 1e-6)
+                   for a, b in zip(out[n], out[names[0]], strict=True))  # fmt: skip
+        print(f"  {n:36s} {np.round(sec[n].sum(axis=1), 2)} s, ratio "
+              f"{np.round(sec[n].sum(axis=1) / sec[names[0]].sum(axis=1), 3)}, same status and "
+              f"bound {same}/{len(kept)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="mode", required=True)
@@ -244,8 +340,15 @@ def main() -> None:
     c.add_argument("--width", type=float, default=1.0)
     c.add_argument("--nodes", type=int, default=6)
     c.add_argument("--cap", type=int, default=3000)
+    m = sub.add_parser("milps")
+    m.add_argument("--part", default="20:40")
+    m.add_argument("--every", type=int, default=15)
+    m.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
-    if args.mode == "pieces":
+    if args.mode == "milps":
+        lo, hi = (int(x) for x in args.part.split(":"))
+        milps((lo, hi), args.every, args.rounds)
+    elif args.mode == "pieces":
         pieces(args.width, args.nodes, args.cap)
     elif args.mode == "size":
         size([float(w) for w in args.widths.split(",")], args.nodes)
