@@ -13,7 +13,8 @@ the processes each step's profile records. The case ``vf`` runs pair (0, 1) of
 ``vector-field-10`` with the paper's [20, 20] policies (``--pairs 0-1``, every other option at its
 default: ``--method auto``), whose MILPs stop at their time limit; it records the seconds, the
 RBPOA's area and the largest gap to a witness. ``vf-leaves`` runs the same with ``--method
-leaves`` (exact leaves, 120 s a direction at most). The machine load is printed before and after.
+leaves`` (exact leaves, 120 s a direction at most) and also records the seconds of each part
+of the directions (one per worker), shortest first. The machine load is printed before and after.
 
 Under :mod:`bench_vs` with ``--this-script`` the same file runs in the baseline tree's folder, so
 the command timed there is the baseline's own ``rebar verify``.
@@ -75,12 +76,18 @@ def run_vf(folder: Path, method: str | None = None) -> dict:
               for w in step.get("witnesses") or [None] * len(D)]  # fmt: skip
     profile = step.get("profile", {})
     ok = np.isfinite(off)
-    return {
+    out = {
         "seconds": round(seconds, 3),
         "area": float(Polygon(-D[ok], -off[ok]).area) if ok.all() else float("nan"),
         "max_gap_to_witness": float(np.nanmax(np.asarray(values) - off)),
         "processes": int(profile.get("processes", 0)),
     }
+    if method == "leaves":  # each part records its seconds / its directions on each of them
+        per = np.asarray(profile.get("seconds_milp", []), float)
+        cuts = np.flatnonzero(np.diff(per) != 0.0) + 1
+        parts = [float(p.sum()) for p in np.split(per, cuts)] if len(per) else []
+        out["part_seconds"] = sorted(round(p, 1) for p in parts)
+    return out
 
 
 def run_case(name: str, ref: dict, folder: Path) -> dict:

@@ -12,12 +12,13 @@ fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per
 
 * raises its bound by the node's LP (:meth:`~shield.verify.cell_leaves.LeafLPs.bound`, shared by
   all directions; infeasible: the node is closed for every direction);
-* solves its MILP over ``c . Δ <= v`` (``v`` the best member's value plus ``1e-6 (1 + |v|)``;
-  the whole node while no member is known), at most ``leaf_seconds``: *infeasible*, no state of
-  the node beats the member, so its bound becomes the member's value; *optimal*, its bound is
-  the MIP dual bound and the node is exact for ``c`` (the MILP's point and the best point of its
-  linear piece are offered as members: the real policies decide); *stopped*, its bound is the
-  dual bound and the node is split.
+* solves its MILP over ``c . Δ <= v + m`` (``v`` the best member's value, ``m`` the proof
+  margin :data:`PROOF_MARGIN`, ``0`` in the first two directions, plus ``1e-6 (1 + |v|)``; the
+  whole node while no member is known), at most ``leaf_seconds``: *infeasible*, no state of the
+  node comes within ``m`` of the member, so its bound becomes ``v + m``; *optimal*, its bound
+  is the MIP dual bound and the node is exact for ``c`` (when the MILP's point beats the
+  member, it and the best point of its linear piece are offered as members: the real policies
+  decide); *stopped*, its bound is the dual bound and the node is split.
 
 A direction ends when every open node that is not exact lies within ``gap`` of the best member,
 or at its share of the time budget. The directions go in :func:`direction_order` (the ends of
@@ -53,16 +54,40 @@ from shield.verify.options import LEAF_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, M
 from shield.verify.pieces import PieceSearch
 from shield.verify.search import DirectionSolver
 
-__all__ = ["ExactReport", "close_directions", "direction_order", "implied_node_bounds"]
+__all__ = [
+    "PROOF_MARGIN",
+    "ExactReport",
+    "close_directions",
+    "direction_order",
+    "implied_node_bounds",
+]
 
 CUTOFF_SLACK = 1e-6
-"""The node MILP keeps ``c . Δ <= v + 1e-6 (1 + |v|)`` below the best member's value ``v``."""
+"""The node MILP keeps ``c . Δ <= v + m + 1e-6 (1 + |v|)`` (``v`` the best member's value, ``m``
+the proof margin)."""
+
+PROOF_MARGIN = 0.1
+"""How far above the best member a node's MILP proves its bound (:func:`close_directions`).
+
+A proof at the member's value itself leaves a node's bound exactly there, and the bound it
+implies in a direction between two such proofs (:func:`implied_node_bounds`) then lies below
+that direction's member by the set's curvature, so the node needs a MILP again. On
+``vector-field-10`` the nodes that need MILPs in most directions lie well inside the set: over
+a part's directions, 3 of 30 such nodes hold no colliding state and the others' minima lie a
+median 0.006-1.43 above the members (docs/benchmarks.md). Asking for ``v + 0.1`` proves that
+much more where it holds, and gives the node's exact minimum where it does not. A proof above
+the member costs more than one at it (the cutoff prunes less), so the first two directions of
+:func:`direction_order`, where every node near the member needs a MILP and no done neighbour
+helps, prove at the member. Measured on the whole command: 0.83x with the ends at the member,
+0.95x with the margin everywhere; 0.05 and 0.2 were slower on a part of the directions (0.2
+ran a direction into its time limit)."""
 
 
 @dataclass
 class ExactReport:
-    """What :func:`close_directions` did: MILPs solved, of which infeasible (the node cannot beat
-    the member), optimal (an exact leaf) and stopped (split); node LPs; directions closed to
+    """What :func:`close_directions` did: MILPs solved, of which infeasible (the node cannot come
+    within the proof margin of the member), optimal (an exact leaf) and stopped (split); node
+    LPs; directions closed to
     ``gap``; (node, direction) bounds raised by the done neighbours
     (:func:`implied_node_bounds`); seconds."""
 
@@ -85,6 +110,7 @@ def close_directions(
     *,
     leaf_seconds: float = LEAF_SECONDS,
     gap: float = 1e-3,
+    margin: float = PROOF_MARGIN,
     progress: Callable[[int], Any] | None = None,
 ) -> ExactReport:
     """Raise the bounds of ``pairs`` (the open nodes of :func:`shield.verify.cells.cell_offsets`)
@@ -102,6 +128,8 @@ def close_directions(
         (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param gap: a direction ends when no open node that is not exact lies more than this below
         its best member.
+    :param margin: how far above the best member a node's MILP proves its bound, after the
+        first two directions (:data:`PROOF_MARGIN`; ``0``: at the member everywhere).
     :param progress: called with ``1`` after each direction.
     """
     report = ExactReport()
@@ -110,8 +138,12 @@ def close_directions(
     system = members.system
     angle = np.arctan2(D[:, 1], D[:, 0])
     finished: list[int] = []
-    for k in direction_order(D):
+    order = direction_order(D)
+    for k in order:
         c, t0 = D[k], time.perf_counter()
+        # the two ends come first, with no done neighbour: a proof above the member costs
+        # every node near it there more than the margin saves later (module docstring)
+        m_k = 0.0 if k in order[:2] else margin
         exact: set[tuple[int, int]] = set()
         if finished and pairs.n_alive:  # what the done neighbours proved about each node
             turn = (angle[finished] - angle[k] + np.pi) % (2 * np.pi) - np.pi
@@ -144,20 +176,22 @@ def close_directions(
             if left <= 0.0:
                 break
             # no member yet: the node's whole MILP (infeasible then means the node is empty)
-            cut = (c, best + CUTOFF_SLACK * (1.0 + abs(best))) if np.isfinite(best) else None
+            goal = best + m_k
+            cut = (c, goal + CUTOFF_SLACK * (1.0 + abs(best))) if np.isfinite(best) else None
             model = leaves.node_model(pairs.ci, pairs.cj, a, b, relax=False, cutoff=cut)
             options = {**LEAF_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
                        "time_limit": max(0.05, min(leaf_seconds, left))}  # fmt: skip
             out = DirectionSolver(model, options, sublevel=False).solve(c)
             report.milps += 1
-            if out.status == "infeasible":  # nothing of the node lies below the member
-                lb[n] = max(lb[n], best)
+            if out.status == "infeasible":  # nothing of the node lies below the member + margin
+                lb[n] = max(lb[n], goal)
                 report.infeasible += 1
             elif out.status == "optimal":
                 lb[n] = max(lb[n], out.dual_bound)
                 exact.add((a, b))
                 report.exact += 1
-                if out.witness is not None:  # the point, and the best of its linear piece
+                near = out.dual_bound <= best + CUTOFF_SLACK * (1.0 + abs(best))
+                if out.witness is not None and near:  # the point, and the best of its piece
                     s, ys = out.witness
                     members.offer(s[None], np.clip(ys[0] - s, -system.eps, system.eps)[None])
                     if pieces is not None:

@@ -53,7 +53,7 @@ from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
 from shield.verify.cell_boxes import AgentCells, GrowingRows
-from shield.verify.cell_exact import ExactReport, close_directions
+from shield.verify.cell_exact import PROOF_MARGIN, ExactReport, close_directions
 from shield.verify.cell_leaves import LeafLPs, LeafReport
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
 from shield.verify.options import LEAF_SECONDS
@@ -236,6 +236,7 @@ def cell_offsets(
     lp_useful: bool = False,
     exact_seconds: float | None = None,
     leaf_seconds: float = LEAF_SECONDS,
+    proof_margin: float = PROOF_MARGIN,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -282,6 +283,8 @@ def cell_offsets(
         the pair's MILP over single nodes); ``None``: none. Its stop at ``gap`` is per direction.
     :param leaf_seconds: seconds of each node's MILP there
         (:data:`~shield.verify.options.LEAF_SECONDS`).
+    :param proof_margin: how far above the best member a node's MILP proves its bound there
+        (:data:`shield.verify.cell_exact.PROOF_MARGIN`).
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search; with ``exact_seconds``, one per direction
@@ -374,7 +377,7 @@ def cell_offsets(
         if leaves is None:
             leaves = LeafLPs(system, networks, i, j, (H, d))
         exact = close_directions(pairs, leaves, members, pieces, float(exact_seconds),
-                                 leaf_seconds=leaf_seconds, gap=gap,
+                                 leaf_seconds=leaf_seconds, gap=gap, margin=proof_margin,
                                  progress=lambda n: report(reported + n, True))  # fmt: skip
         pairs.upper = np.minimum(pairs.upper, members.value)
         stopped_by = "gap" if exact.closed == len(D) else "time_limit"

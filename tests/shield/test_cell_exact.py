@@ -8,8 +8,9 @@ import pytest
 
 from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
-from shield.certificate import STATUS_CELL_BOUND
+from shield.certificate import STATUS_CELL_BOUND, offset_margin
 from shield.network import ReLUNetwork
+from shield.verify.cell_exact import PROOF_MARGIN
 from shield.verify.cells import cell_offsets
 from shield.verify.rbpua import rbpua_samples
 from shield.verify.rebar import pair_job, verify_pair
@@ -54,6 +55,28 @@ def test_leaves_close_to_the_exact_milp_offsets(seed):
     assert np.all(off >= exact - GAP - 1e-5), off - exact
     witness = np.array([w.value for w in step.witnesses])
     assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP + 1e-5)
+
+
+@pytest.mark.slow
+def test_leaves_with_a_large_proof_margin_stay_below_the_exact_milp_offsets():
+    """A node's MILP proves its bound a margin above the best member (infeasible) or gives the
+    node's exact minimum (optimal): with a margin five times the default, every offset of the
+    search still lies below the whole pair's MILP minimum (both with their 1e-6 margins) and
+    within the gap of it, and the margin is proved on some nodes while others get their exact
+    minimum."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _own_agent_nets(8)
+    D = unit_directions(8)
+    exact = np.array(verify_pair(system, nets, 0, 1, D, method="milp").steps[0].offsets)
+    target = (system.collision.H, system.collision.d)
+    res = cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=30.0,
+                       proof_margin=5 * PROOF_MARGIN)  # fmt: skip
+    assert res.exact is not None and res.exact.closed == len(D)
+    assert res.exact.infeasible > 0 and res.exact.exact > 0
+    off = np.array([b - offset_margin(b) for b in res.offsets])
+    assert np.all(off <= exact + 2e-6), off - exact
+    assert np.all(off >= exact - GAP - 1e-5), off - exact
+    assert np.all(res.members_min >= exact - 1e-6)
 
 
 @pytest.mark.slow
