@@ -78,9 +78,9 @@ median 0.006-1.43 above the members (docs/benchmarks.md). Asking for ``v + 0.1``
 much more where it holds, and gives the node's exact minimum where it does not. A proof above
 the member costs more than one at it (the cutoff prunes less), so the first two directions of
 :func:`direction_order`, where every node near the member needs a MILP and no done neighbour
-helps, prove at the member. Measured on the whole command: 0.83x with the ends at the member,
-0.95x with the margin everywhere; 0.05 and 0.2 were slower on a part of the directions (0.2
-ran a direction into its time limit)."""
+helps, prove at the member. Measured on the whole command: 0.83-0.87x with the ends at the
+member (two rounds), 0.95x with the margin everywhere (one). On a part of the directions 0.05
+needed more MILPs (1,487 against 1,308) and 0.2 ran a direction into its time limit."""
 
 
 @dataclass
