@@ -50,7 +50,13 @@ from numpy.typing import NDArray
 
 from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members
-from shield.verify.options import LEAF_MIP_OPTIONS, LEAF_SECONDS, MIP_ABS_GAP, MIP_REL_GAP
+from shield.verify.options import (
+    LEAF_MIP_OPTIONS,
+    LEAF_SECONDS,
+    LEAVES_GAP,
+    MIP_ABS_GAP,
+    MIP_REL_GAP,
+)
 from shield.verify.pieces import PieceSearch
 from shield.verify.search import DirectionSolver
 
@@ -89,7 +95,8 @@ class ExactReport:
     within the proof margin of the member), optimal (an exact leaf) and stopped (split); node
     LPs; directions closed to
     ``gap``; (node, direction) bounds raised by the done neighbours
-    (:func:`implied_node_bounds`); seconds."""
+    (:func:`implied_node_bounds`); seconds; whether it gave up (``give_up``) and left
+    directions undone."""
 
     milps: int = 0
     infeasible: int = 0
@@ -99,6 +106,7 @@ class ExactReport:
     closed: int = 0
     implied: int = 0
     seconds: float = 0.0
+    gave_up: bool = False
 
 
 def close_directions(
@@ -109,8 +117,9 @@ def close_directions(
     seconds: float,
     *,
     leaf_seconds: float = LEAF_SECONDS,
-    gap: float = 1e-3,
+    gap: float = LEAVES_GAP,
     margin: float = PROOF_MARGIN,
+    give_up: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> ExactReport:
     """Raise the bounds of ``pairs`` (the open nodes of :func:`shield.verify.cells.cell_offsets`)
@@ -130,6 +139,10 @@ def close_directions(
         its best member.
     :param margin: how far above the best member a node's MILP proves its bound, after the
         first two directions (:data:`PROOF_MARGIN`; ``0``: at the member everywhere).
+    :param give_up: stop after the first direction that ends at its time limit more than ``gap``
+        below its member (``method="auto"``: the search is not going to close these policies'
+        directions in time; the directions left keep their bounds so far, sound as ever, and
+        :attr:`ExactReport.gave_up` says so).
     :param progress: called with ``1`` after each direction.
     """
     report = ExactReport()
@@ -203,13 +216,17 @@ def close_directions(
                 if not pairs.split(np.array([n])):
                     exact.add((a, b))  # tiny cells: nothing more to do here
         low = float(pairs.lb[:, k].min()) if pairs.n_alive else np.inf
-        report.closed += int(members.value[k] - low <= gap)
+        closed = members.value[k] - low <= gap
+        report.closed += int(closed)
         if np.any(members.value < pairs.upper):
             pairs.upper = np.minimum(pairs.upper, members.value)
             pairs.prune()
         finished.append(k)
         if progress is not None:
             progress(1)
+        if give_up and not closed and time.perf_counter() - t0 >= seconds:
+            report.gave_up = True
+            break
     report.seconds = time.perf_counter() - t_all
     return report
 

@@ -56,7 +56,7 @@ from shield.verify.cell_boxes import AgentCells, GrowingRows
 from shield.verify.cell_exact import PROOF_MARGIN, ExactReport, close_directions
 from shield.verify.cell_leaves import LeafLPs, LeafReport
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
-from shield.verify.options import LEAF_SECONDS
+from shield.verify.options import LEAF_SECONDS, LEAVES_GAP
 from shield.verify.rbpua import sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
@@ -228,7 +228,7 @@ def cell_offsets(
     max_split: int = 20_000,
     attack: int = 2_000,
     attack_every: int = 5,
-    gap: float = 1e-3,
+    gap: float = LEAVES_GAP,
     polish: bool = True,
     lp_leaves: bool = False,
     lp_share: float = 0.5,
@@ -237,6 +237,7 @@ def cell_offsets(
     exact_seconds: float | None = None,
     leaf_seconds: float = LEAF_SECONDS,
     proof_margin: float = PROOF_MARGIN,
+    exact_give_up: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
     """Sound RBPOA offsets of the pair ``(i, j)`` by the cell search (see the module docstring).
@@ -285,6 +286,9 @@ def cell_offsets(
         (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param proof_margin: how far above the best member a node's MILP proves its bound there
         (:data:`shield.verify.cell_exact.PROOF_MARGIN`).
+    :param exact_give_up: the exact search stops after the first direction that ends at its
+        ``exact_seconds`` without closing (``give_up`` of
+        :func:`~shield.verify.cell_exact.close_directions`).
     :param progress: called with the number of directions' worth of the time budget spent since
         the last call (``len(directions)`` in all by the end), so a progress bar counting one
         MILP per direction moves with the search; with ``exact_seconds``, one per direction
@@ -378,6 +382,7 @@ def cell_offsets(
             leaves = LeafLPs(system, networks, i, j, (H, d))
         exact = close_directions(pairs, leaves, members, pieces, float(exact_seconds),
                                  leaf_seconds=leaf_seconds, gap=gap, margin=proof_margin,
+                                 give_up=exact_give_up,
                                  progress=lambda n: report(reported + n, True))  # fmt: skip
         pairs.upper = np.minimum(pairs.upper, members.value)
         stopped_by = "gap" if exact.closed == len(D) else "time_limit"

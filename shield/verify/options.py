@@ -29,6 +29,7 @@ __all__ = [
     "LEAF_MIP_OPTIONS",
     "LEAF_SECONDS",
     "LEAVES_DEFAULT_SECONDS",
+    "LEAVES_GAP",
     "HIGHS_MIP_OPTIONS",
     "METHODS",
     "MIP_ABS_GAP",
@@ -67,7 +68,9 @@ weights.
 METHODS = ("auto", "milp", "cells", "leaves")
 """``"milp"``: exact MILPs (offsets are MIP dual bounds); ``"cells"``: the cell bound; ``"auto"``:
 exact MILPs with a time limit, and where they stop there (:data:`AUTO_GIVE_UP` in a row), the
-step's cell bound too, the larger per direction; ``"leaves"``: the cell search's grid, then per
+exact leaves on the step's other directions (each part giving up at its first direction that
+does not close in time), then where a direction is still open the step's cell bound too, the
+largest per direction; ``"leaves"``: the cell search's grid, then per
 direction a best-first search whose leaves are the pair's MILP over one node
 (:mod:`shield.verify.cell_exact`) (:func:`shield.verify.rebar.verify_pair`)."""
 CELLS_DEFAULT_SECONDS = 60.0
@@ -94,13 +97,17 @@ LEAVES_DEFAULT_SECONDS = 120.0
 """Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On pair (0, 1)
 of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 703
 core-seconds, 18 a direction on average (docs/benchmarks.md)."""
+LEAVES_GAP = 1e-3
+"""How close to its witness (the best true member found) the exact leaves close a direction, and
+where the cell search stops (:func:`shield.verify.cells.cell_offsets`)."""
 AUTO_MILP_SECONDS = 30.0
 """``method="auto"``: seconds per MILP when no ``time_limit`` is given. The MILPs of the reference
 pairs take at most 3.6 s each; those of a ``vector-field-10`` pair of the paper's [20, 20]
 policies do not finish in minutes."""
 AUTO_GIVE_UP = 2
 """``method="auto"``: after this many MILPs of a step in a row stop at their time limit, the step's
-remaining directions are bounded by the cells alone (their MILPs would stop there too)."""
+remaining directions get no MILP (theirs would stop there too): the exact leaves bound them, and
+the cells where the leaves do not close."""
 
 
 @dataclass(frozen=True)
@@ -118,8 +125,8 @@ class VerifyOptions:
     :param mip_abs_gap: HiGHS absolute MIP gap.
     :param obbt: tighten the neuron bounds by LPs before the MILPs.
     :param method: ``"auto"`` (the default: exact MILPs of at most ``time_limit`` seconds,
-        default :data:`AUTO_MILP_SECONDS`, and the step's cell bound too when
-        :data:`AUTO_GIVE_UP` of them in a row stop there), ``"milp"``
+        default :data:`AUTO_MILP_SECONDS`; when :data:`AUTO_GIVE_UP` of them in a row stop there,
+        the exact leaves and, where they do not close, the step's cell bound), ``"milp"``
         (exact, no time limit unless given), ``"cells"`` (:mod:`shield.verify.cells`;
         ``time_limit`` is then the seconds per step) or ``"leaves"``
         (:mod:`shield.verify.cell_exact`; ``time_limit`` is the seconds per direction).
@@ -174,6 +181,9 @@ class VerifyOptions:
                "obbt": self.obbt, "method": self.method}  # fmt: skip
         if self.method == "auto":
             out.update(auto_milp_seconds=AUTO_MILP_SECONDS, auto_give_up=AUTO_GIVE_UP,
+                       auto_leaves_seconds=f"{LEAVES_DEFAULT_SECONDS / AUTO_MILP_SECONDS:g} x MILP "
+                       "time limit", leaf_seconds=LEAF_SECONDS,
+                       leaves_gap=LEAVES_GAP,
                        auto_cells_seconds=f"min({CELLS_DEFAULT_SECONDS:g}, directions x MILP "
                        "time limit)", cells_margin=CELL_MARGIN_RULE)  # fmt: skip
         return out

@@ -61,6 +61,7 @@ from shield.verify.options import (
     CELLS_DEFAULT_SECONDS,
     HIGHS_MIP_OPTIONS,
     LEAVES_DEFAULT_SECONDS,
+    LEAVES_GAP,
     METHODS,
     MIP_ABS_GAP,
     MIP_REL_GAP,
@@ -196,10 +197,11 @@ def _milp_step(
     seeds: int,
     progress: Callable[[int], Any] | None,
     give_up: int | None = None,
-) -> Generator[Call | StepSearch, Any, tuple[StepResult, bool]]:
+) -> Generator[Call | StepSearch, Any, tuple[StepResult, list[int] | None]]:
     """One step by exact MILPs, as jobs (:mod:`shield.verify.scheduler`): the bounds, then the
-    directions. Returns the step and whether the search gave up (``give_up`` stopped MILPs in a
-    row; the directions left have no bound)."""
+    directions. Returns the step and, when the search gave up (``give_up`` stopped MILPs in a
+    row), the directions it left without a MILP (no bound, status ``time_limit``; ``progress``
+    is not called for them: what bounds them next reports them); ``None`` when it did not."""
     options: dict[str, Any] = {
         **HIGHS_MIP_OPTIONS, "mip_rel_gap": mip_rel_gap, "mip_abs_gap": mip_abs_gap,
     }  # fmt: skip
@@ -240,6 +242,7 @@ def _milp_step(
     status: list[str] = []
     seconds: list[float] = []
     nodes: list[int] = []
+    left: list[int] = []
     for k in range(len(D)):
         o = outcomes.get(k)
         if not empty and o is None:  # not attempted (the search gave up): no bound
@@ -247,8 +250,7 @@ def _milp_step(
             status.append(STATUS_TIME_LIMIT)
             seconds.append(0.0)
             nodes.append(0)
-            if progress is not None:
-                progress(1)
+            left.append(k)
             continue
         if empty or o is None:
             offsets.append(None)
@@ -289,7 +291,7 @@ def _milp_step(
         profile=profile,
         witnesses=witnesses,
     )
-    return step, search.abandoned
+    return step, left if search.abandoned else None
 
 
 def cells_step(
@@ -301,16 +303,18 @@ def cells_step(
     target: tuple[NDArray[np.float64], NDArray[np.float64]],
     seconds: float,
     exact: bool = False,
+    give_up: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> StepResult:
     """One step by the cell verifier (:func:`shield.verify.cells.cell_offsets`), with its
     witnesses: a job of its own (:class:`shield.verify.scheduler.Call`); ``progress`` as in
     :func:`~shield.verify.cells.cell_offsets`. ``exact`` (``method="leaves"``): the grid only,
     then ``seconds`` per direction of the search with exact leaves
-    (:mod:`shield.verify.cell_exact`); else ``seconds`` of refinement."""
+    (:mod:`shield.verify.cell_exact`; ``give_up``: it stops at the first direction that does not
+    close in time); else ``seconds`` of refinement."""
     if exact:
         res = cell_offsets(system, networks, i, j, D, target, max_rounds=0, exact_seconds=seconds,
-                           progress=progress)  # fmt: skip
+                           exact_give_up=give_up, progress=progress)  # fmt: skip
     else:
         res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds,
                            progress=progress)  # fmt: skip
@@ -332,10 +336,22 @@ def cells_step(
     )  # fmt: skip
 
 
-def leaves_part(*args: Any, progress: Callable[[int], Any] | None = None) -> tuple[int, StepResult]:
-    """``method="leaves"``: :func:`cells_step` with ``exact=True`` over one part of a step's
-    directions (``args`` as there, without ``exact``), with the id of the process that ran it."""
-    return os.getpid(), cells_step(*args, True, progress=progress)
+def leaves_part(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    seconds: float,
+    give_up: bool = False,
+    progress: Callable[[int], Any] | None = None,
+) -> tuple[int, StepResult]:
+    """``method="leaves"`` (and ``"auto"`` after its MILPs gave up, with ``give_up``):
+    :func:`cells_step` with ``exact=True`` over one part ``D`` of a step's directions, with the id
+    of the process that ran it."""
+    step = cells_step(system, networks, i, j, D, target, seconds, True, give_up, progress)
+    return os.getpid(), step
 
 
 def _joined_parts(
@@ -367,6 +383,62 @@ def _joined_parts(
         verified_safe=step_verified_safe(system.collision, D, offsets, False), profile=profile,
         witnesses=[w for p in parts for w in p.witnesses],
     )  # fmt: skip
+
+
+def _leaves_step(
+    system: MultiAgentSystem,
+    networks: Sequence[ReLUNetwork],
+    i: int,
+    j: int,
+    D: NDArray[np.float64],
+    target: tuple[NDArray[np.float64], NDArray[np.float64]],
+    todo: NDArray[np.int64],
+    seconds: float,
+    seeds: int,
+    progress: Callable[[int], Any] | None,
+    ticked_here: set[int] | None = None,
+) -> Generator[Calls, Any, StepResult]:
+    """The exact leaves over the directions ``todo`` of ``D`` (``seconds`` per direction), in
+    contiguous parts, one per worker (each part's search is its own), as a step of all of ``D``
+    (no offset outside ``todo``).
+
+    :param ticked_here: ``method="auto"``: it gives up at a part's first direction that does not
+        close in time, and reports to ``progress`` only the directions of this set (those the
+        MILPs left); ``None`` (``method="leaves"``): it runs every direction and reports all.
+    """
+    parts = np.array_split(todo, max(1, min(int(seeds), len(todo))))
+    auto = ticked_here is not None
+    calls = tuple(
+        Call(leaves_part, (system, tuple(networks), i, j, D[ks], target, seconds, auto),
+             progress=progress,
+             ticks=sum(int(k) in ticked_here for k in ks) if auto else len(ks))
+        for ks in parts
+    )  # fmt: skip
+    sub = _joined_parts(system, i, j, D[todo], (yield Calls(calls)))
+    K = len(D)
+    if len(todo) == K:
+        return sub
+    if sub.empty:  # no state reaches the target: empty in every direction
+        return _empty_step(D, nodes=(0,) * K)
+    offsets: list[float | None] = [None] * K
+    status, witnesses = [STATUS_TIME_LIMIT] * K, [None] * K
+    for n, k in enumerate(todo):
+        offsets[k], status[k], witnesses[k] = sub.offsets[n], sub.status[n], sub.witnesses[n]
+    return StepResult(
+        directions=D.copy(), offsets=offsets, empty=sub.empty, status=status,
+        verified_safe=False, profile=sub.profile, witnesses=witnesses,
+    )  # fmt: skip
+
+
+def _closed(step: StepResult, todo: NDArray[np.int64]) -> bool:
+    """Every direction of ``todo`` is within the leaves' gap (1e-3) of its witness."""
+    if step.empty:
+        return True
+    for k in todo:
+        o, w = step.offsets[k], step.witnesses[k]
+        if o is None or w is None or w.value - o > LEAVES_GAP + 2.0 * offset_margin(o):
+            return False
+    return True
 
 
 def _larger_bounds(
@@ -422,6 +494,7 @@ def verify_pair(
     workers: int = 1,
     method: str = "milp",
     auto_cells_seconds: float | None = None,
+    auto_leaves_seconds: float | None = None,
 ) -> PairResult:
     """The RBPOAs of the pair ``(i, j)`` for ``steps`` steps (a pure function of its inputs).
 
@@ -447,8 +520,10 @@ def verify_pair(
     :param method: ``"milp"`` (exact MILPs, offsets are MIP dual bounds), ``"auto"`` (exact MILPs
         of at most ``time_limit`` seconds each, default :data:`~shield.verify.options.
         AUTO_MILP_SECONDS`; when :data:`~shield.verify.options.AUTO_GIVE_UP` of them in a row stop
-        at their limit, the step's other directions are left to the step's cell bound, and each
-        direction gets the larger of its two sound offsets, its status saying which) or
+        at their limit, the step's directions without an exact MILP go to the exact leaves, as
+        ``"leaves"`` but each part stopping at its first direction that does not close in time,
+        and when a direction is still more than 1e-3 from its witness, to the step's cell bound
+        too; each direction gets the largest of its sound offsets, its status saying which) or
         ``"cells"``
         (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
         sound but looser, for policies that mostly look at their own agent, such as the
@@ -460,6 +535,9 @@ def verify_pair(
         ``LEAVES_DEFAULT_SECONDS``; offsets are ``"cell_bound"``).
     :param auto_cells_seconds: ``method="auto"``: seconds of a step's cell bound (default: the
         directions times the MILP time limit, at most ``CELLS_DEFAULT_SECONDS``).
+    :param auto_leaves_seconds: ``method="auto"``: seconds per direction of the exact leaves
+        (default ``LEAVES_DEFAULT_SECONDS``, 120, or with ``time_limit`` given, that many times
+        ``time_limit / AUTO_MILP_SECONDS``: four times the MILPs' limit).
     :raises InputError: a bad input (naming the field).
     :raises VerificationError: HiGHS ended a MILP without a sound answer.
     """
@@ -476,6 +554,7 @@ def verify_pair(
         mip_rel_gap=mip_rel_gap, mip_abs_gap=mip_abs_gap, obbt=obbt, obbt_rounds=obbt_rounds,
         relative_box=relative_box, method=method, seeds=workers,
         auto_cells_seconds=check_time_limit(auto_cells_seconds, "auto_cells_seconds"),
+        auto_leaves_seconds=check_time_limit(auto_leaves_seconds, "auto_leaves_seconds"),
     )  # fmt: skip
     job = pair_job(system, networks, i, j, D, steps, progress=progress, **kwargs)
     if workers > 1 and not mp.current_process().daemon:
@@ -504,6 +583,7 @@ def pair_job(
     seeds: int = 1,
     progress: Callable[[int], Any] | None = None,
     auto_cells_seconds: float | None = None,
+    auto_leaves_seconds: float | None = None,
 ) -> PairJob:
     """:func:`verify_pair` (inputs already checked, same defaults) as a pair job of
     :mod:`shield.verify.scheduler`: its heavy parts are yielded as jobs, to run here
@@ -528,16 +608,12 @@ def pair_job(
             res = yield Call(cells_step, (system, tuple(networks), i, j, D, target, seconds),
                              progress=progress, ticks=len(D))  # fmt: skip
         elif method == "leaves":
-            # the directions in contiguous parts, one per worker (each part's search is its own)
             seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else time_limit
-            parts = np.array_split(np.arange(len(D)), max(1, min(int(seeds), len(D))))
-            calls = tuple(Call(leaves_part, (system, tuple(networks), i, j, D[ks], target,
-                                             seconds), progress=progress, ticks=len(ks))
-                          for ks in parts)  # fmt: skip
-            res = _joined_parts(system, i, j, D, (yield Calls(calls)))
+            res = yield from _leaves_step(system, networks, i, j, D, target, np.arange(len(D)),
+                                          seconds, seeds, progress)  # fmt: skip
         else:
             auto = method == "auto"
-            res, gave_up = yield from _milp_step(
+            res, left = yield from _milp_step(
                 system, networks, i, j, D, target,
                 next_state_in_domain=next_state_in_domain,
                 time_limit=AUTO_MILP_SECONDS if auto and time_limit is None else time_limit,
@@ -545,14 +621,28 @@ def pair_job(
                 obbt_rounds=obbt_rounds, relative_box=relative_box, seeds=seeds,
                 progress=progress, give_up=AUTO_GIVE_UP if auto else None,
             )  # fmt: skip
-            if auto and gave_up:
-                seconds = auto_cells_seconds
-                if seconds is None:  # at most what the step's MILPs could have taken
-                    milp_seconds = AUTO_MILP_SECONDS if time_limit is None else time_limit
-                    seconds = min(CELLS_DEFAULT_SECONDS, len(D) * milp_seconds)
-                cells = yield Call(cells_step, (system, tuple(networks), i, j, D, target,
-                                                seconds))  # fmt: skip
-                res = _larger_bounds(system, i, j, res, cells)
+            if auto and left is not None:
+                # the exact leaves on every direction without an exact MILP, each part stopping
+                # at its first direction that does not close in time
+                todo = np.array([k for k, st in enumerate(res.status) if st == STATUS_TIME_LIMIT])
+                if len(todo):
+                    seconds = auto_leaves_seconds
+                    if seconds is None:  # as many times the MILPs' limit as the defaults are
+                        seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else \
+                            time_limit * LEAVES_DEFAULT_SECONDS / AUTO_MILP_SECONDS  # fmt: skip
+                    leaves = yield from _leaves_step(
+                        system, networks, i, j, D, target, todo, seconds, seeds, progress,
+                        set(left),
+                    )  # fmt: skip
+                    res = _larger_bounds(system, i, j, res, leaves)
+                if not _closed(res, todo):  # the cell bound too, where it is larger
+                    seconds = auto_cells_seconds
+                    if seconds is None:  # at most what the step's MILPs could have taken
+                        milp_seconds = AUTO_MILP_SECONDS if time_limit is None else time_limit
+                        seconds = min(CELLS_DEFAULT_SECONDS, len(D) * milp_seconds)
+                    cells = yield Call(cells_step, (system, tuple(networks), i, j, D, target,
+                                                    seconds))  # fmt: skip
+                    res = _larger_bounds(system, i, j, res, cells)
         results.append(res)
         keep = [k for k, o in enumerate(res.offsets) if o is not None]
         # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)

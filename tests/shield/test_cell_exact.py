@@ -79,6 +79,30 @@ def test_leaves_with_a_large_proof_margin_stay_below_the_exact_milp_offsets():
     assert np.all(res.members_min >= exact - 1e-6)
 
 
+def test_leaves_give_up_at_the_first_direction_that_does_not_close():
+    """``exact_give_up`` (``method="auto"``): with no time a direction, the search stops after
+    the first direction that ends open and says so, while without it every direction runs; the
+    progress still counts every direction, and the offsets stay the grid's sound bounds."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _own_agent_nets(5)
+    D = unit_directions(8)
+    target = (system.collision.H, system.collision.d)
+    runs = {}
+    for give_up in (True, False):
+        ticks: list[int] = []
+        runs[give_up] = cell_offsets(system, nets, 0, 1, D, target, max_rounds=0,
+                                     exact_seconds=0.0, exact_give_up=give_up,
+                                     progress=ticks.append)  # fmt: skip
+        assert sum(ticks) == len(D)
+    assert runs[True].exact.gave_up and not runs[False].exact.gave_up
+    # the grid alone closes a few directions: those before the first open one, and no more
+    assert runs[True].exact.closed <= runs[False].exact.closed < len(D)
+    exact = np.array(verify_pair(system, nets, 0, 1, D, method="milp").steps[0].offsets)
+    for res in runs.values():
+        off = np.array([b - offset_margin(b) for b in res.offsets])
+        assert res.stopped_by == "time_limit" and np.all(off <= exact + 2e-6), off - exact
+
+
 @pytest.mark.slow
 def test_vector_field_leaves_raise_the_grid_bound_and_contain_every_sampled_member(vf_pair):  # noqa: F811
     """The paper's ``vector-field-10`` policies, a few seconds a direction: the exact leaves

@@ -78,20 +78,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="seconds per MILP (a stopped MILP still gives a sound, looser bound; default: "
-        "30 with --method auto, none with milp); with --method cells, seconds per step "
-        "(default 60); with --method leaves, seconds per direction (default 120)",
+        "30 with --method auto, whose exact leaves then get 4x this a direction, none with "
+        "milp); with --method cells, seconds per step (default 60); with --method leaves, "
+        "seconds per direction (default 120)",
     )
     parser.add_argument(
         "--method",
         choices=("auto", "milp", "cells", "leaves"),
         default="auto",
         help="auto (default): exact MILPs within --time-limit; when two in a row stop there, "
-        "the step's cell bound too (at most 60 s), the larger per direction; milp: exact MILPs "
+        "the exact leaves on the step's other directions (each worker's part giving up at its "
+        "first direction that does not close in time) and, where they do not close, the "
+        "step's cell bound too (at most 60 s), the largest per direction; milp: exact MILPs "
         "only; "
         "cells: sound cell bounds over each agent's own state and noise, fast and looser, for "
         "policies that mostly look at their own agent (vector-field); leaves: the cell bound "
         "raised per direction by exact MILPs over single cell pairs until it is within 1e-3 of "
-        "a witness (a vector-field-10 pair of the paper's policies: about 7 minutes on 2 cores)",
+        "a witness (a vector-field-10 pair of the paper's policies: about 4 minutes on 2 cores)",
     )
     parser.add_argument(
         "--pairs",
@@ -238,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
               f"{'' if args.method == 'auto' else '; --method auto adds the cell bound'}")
     if args.method == "auto" and "cell_bound" in statuses:
         print(f"directions: {statuses.count('cell_bound')} of {len(statuses)} bounded by the "
-              "cell bound, larger than their stopped MILP's (docs/verify.md)")  # fmt: skip
+              "exact leaves or the cell bound, larger than their stopped MILP's; the max gap "
+              "says how close (docs/verify.md)")  # fmt: skip
     missing = sum(w is None for e in cert.entries for step in e.steps if not step.empty
                   for w in (step.witnesses or (None,) * len(step.offsets)))  # fmt: skip
     print("max gap: the largest (witness value - offset) of the first step: how far an offset "
