@@ -31,13 +31,14 @@ import highspy
 import numpy as np
 from numpy.typing import NDArray
 
+from rebar_env.geometry import Polygon
 from shield.highs import new_highs
 from shield.verify.bounds import BOUND_ABS_TOL, BOUND_REL_TOL, interval_bounds
 from shield.verify.crown import linear_bounds
 from shield.verify.milp import PairModel
 from shield.verify.uncertainty import Region, measurement_domain
 
-__all__ = ["LeafLPs", "LeafReport"]
+__all__ = ["LeafLPs", "LeafReport", "cut_positions"]
 
 
 @dataclass
@@ -52,6 +53,45 @@ class LeafReport:
     raised: int = 0
     closed: int = 0
     seconds: float = 0.0
+
+
+def cut_positions(
+    pi_lo: NDArray[np.float64],
+    pi_hi: NDArray[np.float64],
+    pj_lo: NDArray[np.float64],
+    pj_hi: NDArray[np.float64],
+    c: NDArray[np.float64],
+    g: float,
+) -> tuple[tuple[NDArray[np.float64], NDArray[np.float64]], ...] | None:
+    """The boxes of two agents' positions cut by ``c . (p_j - p_i) <= g``: boxes ``(lo, hi)`` of
+    ``p_i`` and of ``p_j`` that hold every point of ``[pi_lo, pi_hi] x [pj_lo, pj_hi]`` keeping
+    the cut, each bound moved outwards by ``1e-9 (1 + |bound|)`` for rounding (``None``: the cut
+    leaves nothing of the boxes).
+
+    From ``c . p_j <= g + max c . p_i`` and ``-c . p_i <= g - min c . p_j`` over the boxes, each
+    axis's bound is what the halfspace leaves once the other axes take their least share. Where
+    the cut passes near a corner of the node's box of ``Δ = p_j - p_i``, both agents keep a
+    strip only as wide as the cut leaves of ``Δ``.
+    """
+    c = np.asarray(c, dtype=np.float64)
+    out = []
+    for lo, hi, w, rhs in (
+        (pi_lo, pi_hi, -c, g - float(np.minimum(c * pj_lo, c * pj_hi).sum())),
+        (pj_lo, pj_hi, c, g + float(np.maximum(c * pi_lo, c * pi_hi).sum())),
+    ):
+        lo = np.array(lo, dtype=np.float64)
+        hi = np.array(hi, dtype=np.float64)
+        least = np.minimum(w * lo, w * hi)  # each axis's least share of w . p over the box
+        for ax in np.nonzero(np.abs(w) > 1e-12)[0]:
+            bound = (rhs - (least.sum() - least[ax])) / w[ax]  # w[ax] p[ax] <= the rest's room
+            if w[ax] > 0:
+                hi[ax] = min(hi[ax], bound + 1e-9 * (1.0 + abs(bound)))
+            else:
+                lo[ax] = max(lo[ax], bound - 1e-9 * (1.0 + abs(bound)))
+        if np.any(lo > hi):
+            return None
+        out.append((lo, hi))
+    return tuple(out)
 
 
 class LeafLPs:
@@ -71,6 +111,9 @@ class LeafLPs:
         self.system, self.networks, self.i, self.j = system, list(networks), i, j
         self.target = (np.asarray(target[0], float), np.asarray(target[1], float))
         self.dlo, self.dhi = measurement_domain(system)
+        v = Polygon(*self.target).vertices  # the target's box, as the cell search bounds it
+        pad = 1e-9 * (1.0 + np.abs(v).max())
+        self.t_lo, self.t_hi = v.min(axis=0) - pad, v.max(axis=0) + pad
         self.cache_size = int(cache_size)
         # (cell of i, cell of j) -> (model, highs, directions done) or None: proved empty
         self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()
@@ -91,6 +134,12 @@ class LeafLPs:
         :class:`~shield.verify.cell_boxes.AgentCells`; ``cutoff``: :class:`PairModel`'s, the
         node's states with ``c . Δ <= v`` only).
 
+        The two agents' position boxes are first cut (:func:`cut_positions`) by what every state
+        of the node that reaches the target keeps: ``Δ + (w_j - w_i)`` lies in the target, so
+        ``Δ`` in the target's box less the cells' box of ``w_j - w_i``, and with a cutoff,
+        ``c . Δ <= v``. The policies' bounds then hold over the cut boxes, which is all the
+        model needs: they hold every state it keeps.
+
         A cell bounds its agent's own measurement error, so the measured box of a policy's input
         is the cells' ``clip(s + e)`` on the components whose error a cell bounds and the whole
         measurement domain elsewhere: with one shared measurement, the own components of both
@@ -98,14 +147,26 @@ class LeafLPs:
         the partner has a noise draw of its own, which no cell bounds)."""
         system, nx = self.system, self.system.state_dim
         s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
+        box = {self.i: (ci.lo[a].copy(), ci.hi[a].copy()),
+               self.j: (cj.lo[b].copy(), cj.hi[b].copy())}  # fmt: skip
+        rel_lo = self.t_lo - (cj.w_hi[b] - ci.w_lo[a])  # Δ = Δ' - (w_j - w_i), Δ' in the target
+        rel_hi = self.t_hi - (cj.w_lo[b] - ci.w_hi[a])
+        cuts = [(axis, rel_hi[k]) for k, axis in enumerate(np.eye(2))]
+        cuts += [(-axis, -rel_lo[k]) for k, axis in enumerate(np.eye(2))]
+        for cut in cuts if cutoff is None else [*cuts, cutoff]:
+            kept = cut_positions(box[self.i][0][:2], box[self.i][1][:2], box[self.j][0][:2],
+                                 box[self.j][1][:2], *cut)  # fmt: skip
+            if kept is not None:  # (None: nothing is left, which the LP/MILP finds infeasible)
+                for agent, (lo, hi) in zip((self.i, self.j), kept, strict=True):
+                    box[agent][0][:2], box[agent][1][:2] = lo, hi
         own_box = {}
-        for agent, cell, idx in ((self.i, ci, a), (self.j, cj, b)):
+        for agent, (lo, hi) in box.items():
             own = slice(agent * nx, (agent + 1) * nx)
-            s_lo[own], s_hi[own] = cell.lo[idx, :nx], cell.hi[idx, :nx]
+            s_lo[own], s_hi[own] = lo[:nx], hi[:nx]
             own_box[agent] = (
                 own,
-                np.clip(cell.lo[idx, :nx] + cell.lo[idx, nx:], self.dlo[own], self.dhi[own]),
-                np.clip(cell.hi[idx, :nx] + cell.hi[idx, nx:], self.dlo[own], self.dhi[own]),
+                np.clip(lo[:nx] + lo[nx:], self.dlo[own], self.dhi[own]),
+                np.clip(hi[:nx] + hi[nx:], self.dlo[own], self.dhi[own]),
             )
         shared = system.measurement == "shared"
         seen = {}  # agent -> the box of its policy's input
@@ -117,7 +178,8 @@ class LeafLPs:
             y_lo -= 1e-12 * (1 + np.abs(y_lo))  # the rounding of s + e
             y_hi += 1e-12 * (1 + np.abs(y_hi))
             seen[ag] = (y_lo, y_hi)
-        region = Region(s_lo, s_hi, cj.lo[b, :2] - ci.hi[a, :2], cj.hi[b, :2] - ci.lo[a, :2])
+        (i_lo, i_hi), (j_lo, j_hi) = box[self.i], box[self.j]
+        region = Region(s_lo, s_hi, j_lo[:2] - i_hi[:2], j_hi[:2] - i_lo[:2])
         bounds = {}
         for ag in (self.i, self.j):
             net = self.networks[ag]

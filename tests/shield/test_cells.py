@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rebar_env.geometry import unit_directions
+from rebar_env.geometry import Polygon, unit_directions
 from rebar_env.scenarios import make_scenario
 from shield.certificate import STATUS_CELL_BOUND
 from shield.network import ReLUNetwork, load_network
@@ -201,13 +201,69 @@ def test_vector_field_lp_leaves_contain_every_sampled_member(vf_pair):
     assert np.all(res.members_min >= res.offsets)
 
 
-@pytest.mark.parametrize("measurement", ["shared", "independent"])
-def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement):
+def test_leaf_model_cuts_keep_every_state_that_reaches_the_target(vf_pair):
+    """The node model's position boxes, cut by the target (``Δ + w_j - w_i`` in its box) and
+    by a cutoff ``c . Δ <= v``, hold every sampled state of the node that the real policies take
+    into the target (and that keeps ``c . Δ <= v``, ``v`` among theirs), on ``vector-field-10``
+    grid nodes whose cells lie 1.2-2.5 m apart; and each cut leaves the boxes smaller than the
+    cells in some of them."""
+    from shield.verify.cell_boxes import AgentCells
+    from shield.verify.cell_leaves import LeafLPs
+    from shield.verify.cell_members import step_violation
+
+    system, nets = vf_pair
+    nx, D = system.state_dim, unit_directions(8)
+    H, d = system.collision.H, system.collision.d
+    cells = [AgentCells(system, nets[a], a, D) for a in (0, 1)]
+    grid = [c.initial(1.0) for c in cells]
+    centre = [0.5 * (c.lo[g, :2] + c.hi[g, :2]) for c, g in zip(cells, grid, strict=True)]
+    dist = np.linalg.norm(centre[1][None] - centre[0][:, None], axis=2)
+    near = np.argwhere((dist > 1.2) & (dist < 2.5))
+    rng = np.random.default_rng(5)
+    leaves = LeafLPs(system, nets, 0, 1, (H, d))
+    reached, shrunk = {False: 0, True: 0}, {False: 0, True: 0}
+    for a, b in near[rng.choice(len(near), size=8, replace=False)]:
+        a, b = int(grid[0][a]), int(grid[1][b])
+        c = rng.normal(size=2)
+        c /= np.linalg.norm(c)
+        n = 40_000
+        st = rng.uniform(system.x_low, system.x_high, size=(n, *system.x_low.shape))
+        er = rng.uniform(-1.0, 1.0, size=st.shape) * system.eps
+        for agent, cell, k in ((0, cells[0], a), (1, cells[1], b)):
+            st[:, agent] = rng.uniform(cell.lo[k, :nx], cell.hi[k, :nx], size=(n, nx))
+            er[:, agent] = np.clip(rng.uniform(cell.lo[k, nx:], cell.hi[k, nx:], size=(n, nx)),
+                                   -system.eps[agent], system.eps[agent])  # fmt: skip
+        rel, viol = step_violation(system, nets, 0, 1, st, er, Polygon(H, d))
+        rel_lo = cells[1].lo[b, :2] - cells[0].hi[a, :2]
+        rel_hi = cells[1].hi[b, :2] - cells[0].lo[a, :2]
+        ends = [f(c * rel_lo, c * rel_hi).sum() for f in (np.minimum, np.maximum)]
+        members = rel[viol <= 0.0] @ c  # the cutoff among them, or a quarter across the node
+        v = float(np.quantile(members, 0.3) if len(members) else np.dot(ends, [0.75, 0.25]))
+        own = np.concatenate([np.arange(2), nx + np.arange(2)])
+        cell_width = np.concatenate([cells[0].hi[a, :2] - cells[0].lo[a, :2],
+                                     cells[1].hi[b, :2] - cells[1].lo[b, :2]])  # fmt: skip
+        for cut in (False, True):
+            model = leaves.node_model(cells[0], cells[1], a, b, relax=False,
+                                      cutoff=(c, v) if cut else None)  # fmt: skip
+            lo, hi = model.arrays["col_lo"][model.s], model.arrays["col_hi"][model.s]
+            keep = (viol <= 0.0) & ((rel @ c <= v) if cut else True)
+            flat = st[keep].reshape(int(keep.sum()), st[0].size)
+            assert np.all(flat >= lo) and np.all(flat <= hi), cut
+            reached[cut] += int(keep.sum())
+            shrunk[cut] += bool(np.sum(hi[own] - lo[own]) < np.sum(cell_width) - 1e-6)
+    assert min(reached.values()) > 100 and min(shrunk.values()) >= 4, (reached, shrunk)
+
+
+@pytest.mark.parametrize(("measurement", "cut"),
+                         [("shared", False), ("independent", False), ("shared", True)])
+def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement, cut):
     """The node LP (:mod:`shield.verify.cell_leaves`) is a relaxation of its node: for true
     states and errors in the node's cells, measured as the system measures them (with
     independent measurements, each policy's view of its partner has a noise draw no cell
-    bounds), the measured inputs lie in the model's measured columns and the first layer's
-    pre-activations in its neuron bounds."""
+    bounds), the true and measured states lie in the model's columns and the first layer's
+    pre-activations in its neuron bounds. With a cutoff ``c . Δ <= v`` (``v`` a quarter of the
+    way across the node), the same for every state that keeps it (the model's boxes are cut
+    first, and smaller)."""
     from dataclasses import replace
 
     from shield.verify.cell_boxes import AgentCells
@@ -227,11 +283,24 @@ def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement):
         e_hi = np.where(r[a] > 1e-6, e_lo + 0.1 * r[a], r[a])
         cell.add(np.hstack([centre - 0.25, e_lo]), np.hstack([centre + 0.25, e_hi]))
     leaves = LeafLPs(system, nets, i, j, (system.collision.H, system.collision.d))
-    checked = 0
+    checked = shrunk = 0
     for a, b in zip(range(6), range(6), strict=True):
-        model = leaves.node_model(cells[0], cells[1], int(a), int(b))
+        cutoff = None
+        if cut:
+            c = rng.normal(size=2)
+            c /= np.linalg.norm(c)
+            rel_lo = cells[1].lo[b, :2] - cells[0].hi[a, :2]
+            rel_hi = cells[1].hi[b, :2] - cells[0].lo[a, :2]
+            ends = [f(c * rel_lo, c * rel_hi).sum() for f in (np.minimum, np.maximum)]
+            cutoff = (c, float(ends[0] + 0.25 * (ends[1] - ends[0])))
+        model = leaves.node_model(cells[0], cells[1], int(a), int(b), cutoff=cutoff)
         lo, hi = model.arrays["col_lo"], model.arrays["col_hi"]
-        for _ in range(200):
+        pos = np.concatenate([model.s[i * nx : i * nx + 2], model.s[j * nx : j * nx + 2]])
+        cell_box = np.concatenate([cells[0].hi[a, :2] - cells[0].lo[a, :2],
+                                   cells[1].hi[b, :2] - cells[1].lo[b, :2]])  # fmt: skip
+        shrunk += bool(np.sum(hi[pos] - lo[pos]) < np.sum(cell_box) - 1e-6)
+        kept = 0
+        while kept < 200:
             s = rng.uniform(system.x_low, system.x_high)
             e = [rng.uniform(-1.0, 1.0, size=s.shape) * system.eps for _ in "ij"]
             for slot, (agent, cell, c) in enumerate(((i, cells[0], a), (j, cells[1], b))):
@@ -239,6 +308,10 @@ def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement):
                 own = rng.uniform(cell.lo[c, nx:], cell.hi[c, nx:])
                 for view in (e if measurement == "shared" else e[slot : slot + 1]):
                     view[agent] = np.clip(own, -system.eps[agent], system.eps[agent])
+            if cutoff is not None and cutoff[0] @ (s[j, :2] - s[i, :2]) > cutoff[1]:
+                continue
+            kept += 1
+            assert np.all(lo[model.s] <= s.reshape(-1)) and np.all(s.reshape(-1) <= hi[model.s])
             views = [system.clip_state(s + ev).reshape(-1) for ev in e]
             if measurement == "shared":
                 views = [views[0], views[0]]
@@ -251,3 +324,4 @@ def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement):
                 assert np.all(lo[z] - 1e-9 <= pre) and np.all(pre <= hi[z] + 1e-9)
             checked += 1
     assert checked == 1200
+    assert shrunk == (6 if cut else 0)  # the cut leaves each node's position boxes smaller
