@@ -9,7 +9,9 @@ each seeing the other agent's measured box, and the target on the exact next rel
 restricted to the node (true states of ``i`` and ``j`` in their cells, every other agent anywhere
 in X, ``p_j - p_i`` in the node's relative box, the measured columns of ``i`` and ``j`` boxed to
 ``clip(s + e)`` over the cell, every neuron bounded by the tighter of interval arithmetic and
-linear bound propagation over those measured boxes: a superset of the node's states, so sound)
+linear bound propagation over those measured boxes, after cutting the two position boxes by
+what the target implies for ``Δ``, :func:`cut_positions`: a superset of the node's states that
+reach the target, so sound)
 and passes it to one HiGHS model, cached, so every direction reuses it by changing its costs only.
 
 * **Infeasible LP**: the node cannot reach the target for any direction and is closed for all of
