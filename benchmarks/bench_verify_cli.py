@@ -62,7 +62,7 @@ def run_vf(folder: Path, method: str | None = None) -> dict:
     ``method``: ``--method`` given)."""
     from rebar_env.geometry import Polygon
 
-    out = folder / "vf.json"
+    out = folder / f"vf-{method or 'auto'}.json"  # one per case: a run refuses another's --out
     cmd = [sys.executable, "-m", "training.cli", "verify", "--scenario", "vector-field-10",
            "--policies", *map(str, VF_POLICIES), "--pairs", "0-1", "--out", str(out),
            "--no-cache", "--no-progress"]  # fmt: skip
