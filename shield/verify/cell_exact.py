@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from shield.certificate import offset_margin
 from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members
 from shield.verify.options import (
@@ -136,7 +137,8 @@ def close_directions(
     :param leaf_seconds: seconds of each node's MILP
         (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param gap: a direction ends when no open node that is not exact lies more than this below
-        its best member.
+        its best member, less twice :func:`~shield.certificate.offset_margin`, so that the
+        recorded offset lies within ``gap`` of its witness.
     :param margin: how far above the best member a node's MILP proves its bound, after the
         first two directions (:data:`PROOF_MARGIN`; ``0``: at the member everywhere).
     :param give_up: stop after the first direction that ends at its time limit more than ``gap``
@@ -172,8 +174,9 @@ def close_directions(
             pairs.lb[:, k] = np.maximum(pairs.lb[:, k], implied)
         while pairs.n_alive and time.perf_counter() - t0 < seconds:
             lb, best = pairs.lb[:, k], float(members.value[k])
+            close = _closing_gap(gap, best)
             n = _lowest_open(lb, pairs.pi, pairs.pj, exact)
-            if n is None or not np.isfinite(lb[n]) or lb[n] >= best - gap:
+            if n is None or not np.isfinite(lb[n]) or lb[n] >= best - close:
                 break
             a, b = int(pairs.pi[n]), int(pairs.pj[n])
             got = leaves.bound(pairs.ci, pairs.cj, a, b, D, np.array([k]))
@@ -183,7 +186,7 @@ def close_directions(
                 continue
             if got[0] > lb[n]:
                 lb[n] = got[0]
-                if got[0] >= best - gap:
+                if got[0] >= best - close:
                     continue
             left = seconds - (time.perf_counter() - t0)
             if left <= 0.0:
@@ -216,7 +219,7 @@ def close_directions(
                 if not pairs.split(np.array([n])):
                     exact.add((a, b))  # tiny cells: nothing more to do here
         low = float(pairs.lb[:, k].min()) if pairs.n_alive else np.inf
-        closed = members.value[k] - low <= gap
+        closed = members.value[k] - low <= _closing_gap(gap, float(members.value[k]))
         report.closed += int(closed)
         if np.any(members.value < pairs.upper):
             pairs.upper = np.minimum(pairs.upper, members.value)
@@ -323,6 +326,13 @@ def implied_node_bounds(
                 comb = np.where(np.isfinite(comb), comb - 1e-9 * (1.0 + np.abs(comb)), -np.inf)
             out = np.maximum(out, comb)
     return out
+
+
+def _closing_gap(gap: float, best: float) -> float:
+    """How close to the member ``best`` a direction's bound must come so that its recorded
+    offset (the bound less :func:`~shield.certificate.offset_margin`) lies within ``gap`` of it:
+    ``gap`` less twice that margin."""
+    return gap - 2.0 * offset_margin(best) if np.isfinite(best) else gap
 
 
 def _lowest_open(

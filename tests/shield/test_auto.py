@@ -60,7 +60,7 @@ def test_auto_closes_the_stopped_directions_with_the_exact_leaves():
     assert np.all(off <= exact + 2e-6), off - exact
     assert np.all(off >= exact - GAP - 1e-5), off - exact
     witness = np.array([w.value for w in auto.witnesses])
-    assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP + 1e-5)
+    assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP)
 
 
 def test_auto_takes_the_larger_sound_bound_where_milps_stop():

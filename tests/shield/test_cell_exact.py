@@ -54,7 +54,7 @@ def test_leaves_close_to_the_exact_milp_offsets(seed):
     assert np.all(off <= exact + 2e-6), off - exact
     assert np.all(off >= exact - GAP - 1e-5), off - exact
     witness = np.array([w.value for w in step.witnesses])
-    assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP + 1e-5)
+    assert np.all(witness >= exact - 1e-6) and np.all(witness - off <= GAP)
 
 
 @pytest.mark.slow
