@@ -282,7 +282,10 @@ def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement, cut
         e_lo = np.where(r[a] > 1e-6, sign * 0.2 * r[a], -r[a])
         e_hi = np.where(r[a] > 1e-6, e_lo + 0.1 * r[a], r[a])
         cell.add(np.hstack([centre - 0.25, e_lo]), np.hstack([centre + 0.25, e_hi]))
-    leaves = LeafLPs(system, nets, i, j, (system.collision.H, system.collision.d))
+    # a target every next state reaches, so the model keeps every state of the node (the cut
+    # by the target itself is tested on states that reach it, above)
+    far = (np.vstack([np.eye(2), -np.eye(2)]), np.full(4, 1e3))
+    leaves = LeafLPs(system, nets, i, j, far)
     checked = shrunk = 0
     for a, b in zip(range(6), range(6), strict=True):
         cutoff = None
