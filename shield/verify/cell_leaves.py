@@ -40,7 +40,7 @@ from shield.verify.crown import linear_bounds
 from shield.verify.milp import PairModel
 from shield.verify.uncertainty import Region, measurement_domain
 
-__all__ = ["LeafLPs", "LeafReport", "cut_positions"]
+__all__ = ["LeafLPs", "LeafReport", "cut_positions", "target_box"]
 
 
 @dataclass
@@ -55,6 +55,16 @@ class LeafReport:
     raised: int = 0
     closed: int = 0
     seconds: float = 0.0
+
+
+def target_box(
+    H: NDArray[np.float64], d: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The box of the target ``{Δ' : H Δ' <= d}`` (from its vertices, each side moved outwards
+    by ``1e-9 (1 + |side|)``): where the cell search and the node models look for ``Δ'``."""
+    v = Polygon(H, d).vertices
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    return lo - 1e-9 * (1.0 + np.abs(lo)), hi + 1e-9 * (1.0 + np.abs(hi))
 
 
 def cut_positions(
@@ -113,9 +123,7 @@ class LeafLPs:
         self.system, self.networks, self.i, self.j = system, list(networks), i, j
         self.target = (np.asarray(target[0], float), np.asarray(target[1], float))
         self.dlo, self.dhi = measurement_domain(system)
-        v = Polygon(*self.target).vertices  # the target's box, as the cell search bounds it
-        pad = 1e-9 * (1.0 + np.abs(v).max())
-        self.t_lo, self.t_hi = v.min(axis=0) - pad, v.max(axis=0) + pad
+        self.t_lo, self.t_hi = target_box(*self.target)
         self.cache_size = int(cache_size)
         # (cell of i, cell of j) -> (model, highs, directions done) or None: proved empty
         self._cache: OrderedDict[tuple[int, int], tuple | None] = OrderedDict()

@@ -54,7 +54,7 @@ from rebar_env.system import MultiAgentSystem
 from shield.network import ReLUNetwork
 from shield.verify.cell_boxes import AgentCells, GrowingRows
 from shield.verify.cell_exact import PROOF_MARGIN, ExactReport, close_directions
-from shield.verify.cell_leaves import LeafLPs, LeafReport
+from shield.verify.cell_leaves import LeafLPs, LeafReport, target_box
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
 from shield.verify.options import LEAF_SECONDS, LEAVES_GAP
 from shield.verify.rbpua import sample_states
@@ -297,10 +297,8 @@ def cell_offsets(
     t0 = time.perf_counter()
     D = np.asarray(directions, dtype=np.float64)
     H, d = np.asarray(target[0], dtype=np.float64), np.asarray(target[1], dtype=np.float64)
-    v = Polygon(H, d).vertices
-    span = v.max(axis=0) - v.min(axis=0)
-    t_lo = v.min(axis=0) - 1e-9 * (1 + np.abs(v.min(axis=0)))
-    t_hi = v.max(axis=0) + 1e-9 * (1 + np.abs(v.max(axis=0)))
+    t_lo, t_hi = target_box(H, d)
+    span = t_hi - t_lo
     width = float(initial_width) if initial_width else max(1e-3, 0.5 * float(span.min()))
     cells = [AgentCells(system, networks[a], a, D) for a in (i, j)]
     idx = [c.initial(width) for c in cells]

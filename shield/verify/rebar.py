@@ -431,14 +431,13 @@ def _leaves_step(
 
 
 def _closed(step: StepResult, todo: NDArray[np.int64]) -> bool:
-    """Every direction of ``todo`` is within the leaves' gap (1e-3) of its witness."""
+    """Every direction of ``todo`` has an offset within the leaves' gap (1e-3) of its witness
+    (what the leaves close a direction to)."""
     if step.empty:
         return True
-    for k in todo:
-        o, w = step.offsets[k], step.witnesses[k]
-        if o is None or w is None or w.value - o > LEAVES_GAP + 2.0 * offset_margin(o):
-            return False
-    return True
+    offsets, witnesses = step.offsets, step.witnesses
+    return all(offsets[k] is not None and witnesses[k] is not None
+               and witnesses[k].value - offsets[k] <= LEAVES_GAP for k in todo)  # fmt: skip
 
 
 def _larger_bounds(
