@@ -22,9 +22,11 @@ fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per
 
 A direction ends when every open node that is not exact lies within ``gap`` of the best member,
 or at its share of the time budget. The directions go in :func:`direction_order` (the ends of
-the run, then halving), and before each one every node's bound is raised by what its two
-nearest done directions proved about it (:func:`implied_node_bounds`: a node that could not
-beat the member at 0 and 18 degrees rarely can at 9), so most nodes never need a MILP twice.
+the run, then halving), and before each one every node's bound is raised by what the done
+directions proved about it (:func:`implied_node_bounds`: a node that could not beat the member
+at 0 and 18 degrees rarely can at 9), so most nodes never need a MILP twice. All done directions
+count, not only the nearest on each side: a farther one's proof above its member can bound a
+node more (1.5% fewer node MILPs on pair (0, 1) of ``vector-field-10``, docs/benchmarks.md).
 
 Each step raises a node's bound to another sound bound only, so the offset, the smallest bound
 over the open nodes, is sound whenever the search stops;
@@ -151,7 +153,6 @@ def close_directions(
     t_all = time.perf_counter()
     D = pairs.D
     system = members.system
-    angle = np.arctan2(D[:, 1], D[:, 0])
     finished: list[int] = []
     order = direction_order(D)
     for k in order:
@@ -160,15 +161,12 @@ def close_directions(
         # every node near it there more than the margin saves later (module docstring)
         m_k = 0.0 if k in order[:2] else margin
         exact: set[tuple[int, int]] = set()
-        if finished and pairs.n_alive:  # what the done neighbours proved about each node
-            turn = (angle[finished] - angle[k] + np.pi) % (2 * np.pi) - np.pi
-            near = [finished[int(np.argmin(np.where(side, np.abs(turn), np.inf)))]
-                    for side in (turn > 0, turn < 0) if np.any(side)]  # fmt: skip
+        if finished and pairs.n_alive:  # what the done directions proved about each node
             pi, pj = pairs.pi, pairs.pj
             implied = implied_node_bounds(
                 pairs.cj.lo[pj, :2] - pairs.ci.hi[pi, :2],
                 pairs.cj.hi[pj, :2] - pairs.ci.lo[pi, :2],
-                c, [(D[m], pairs.lb[:, m]) for m in near],
+                c, [(D[m], pairs.lb[:, m]) for m in finished],
             )  # fmt: skip
             report.implied += int(np.sum(implied > pairs.lb[:, k]))
             pairs.lb[:, k] = np.maximum(pairs.lb[:, k], implied)
