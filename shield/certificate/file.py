@@ -296,7 +296,7 @@ def build_certificate(
         paths are relative to the working directory.
     :param directions: the ``(K, 2)`` direction set.
     :param pairs: finished pairs: :class:`PairEntry` or anything with an ``entry()`` method
-        (:class:`shield.verify.rebar.PairResult`); fewer than all pairs = partial.
+        (:class:`shield.verify.results.PairResult`); fewer than all pairs = partial.
     :param steps: steps per pair.
     :param next_state_in_domain: the option used.
     :param time_limit: the per-MILP time limit used.

@@ -7,8 +7,9 @@ bounds), :mod:`~shield.verify.pieces` and :mod:`~shield.verify.search` (the per-
 :mod:`~shield.verify.cell_boxes`, :mod:`~shield.verify.cell_members`,
 :mod:`~shield.verify.cell_leaves` and :mod:`~shield.verify.cells` (``method="cells"``),
 :mod:`~shield.verify.cell_exact` (its exact leaves, ``method="leaves"``),
-:mod:`~shield.verify.rbpua` (sampled under-approximations), :mod:`~shield.verify.rebar` (one
-pair: :func:`verify_pair`), and the run:
+:mod:`~shield.verify.rbpua` (sampled under-approximations), :mod:`~shield.verify.results`
+(what a pair's verification returns), :mod:`~shield.verify.cell_steps` (the cell and leaves
+steps as jobs), :mod:`~shield.verify.rebar` (one pair: :func:`verify_pair`), and the run:
 :mod:`~shield.verify.options`, :mod:`~shield.verify.inputs`, :mod:`~shield.verify.cache`,
 :mod:`~shield.verify.backends` and :mod:`~shield.verify.run` (:func:`run_verification`).
 It writes certificates (:mod:`shield.certificate`) and knows nothing of the runtime shield.
@@ -18,7 +19,8 @@ from shield.verify.backends import BACKENDS, default_workers, verify_pairs
 from shield.verify.cache import PairCache, pair_cache_key, verifier_source_hash
 from shield.verify.inputs import parse_pairs
 from shield.verify.options import VerifyOptions
-from shield.verify.rebar import PairResult, StepResult, verify_pair, verify_system
+from shield.verify.rebar import verify_pair, verify_system
+from shield.verify.results import PairResult, StepResult
 from shield.verify.run import PairOutcome, RunReport, run_verification
 
 __all__ = [

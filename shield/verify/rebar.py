@@ -17,37 +17,34 @@ at that moment (sound, looser; status ``"time_limit"``); a dual bound of ``-inf`
 ``None`` (no constraint in that direction: the set is unbounded and the pair is not verified). An
 infeasible MILP means the backprojection set is empty (``empty=True``; the offsets then carry no
 information: ``None``). Any other HiGHS status raises :class:`VerificationError`.
+
+The other methods' steps (the cell bound, the exact leaves, what ``method="auto"`` runs after its
+MILPs give up) are in :mod:`shield.verify.cell_steps`; what a pair returns is in
+:mod:`shield.verify.results`.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import time
 from collections.abc import Callable, Generator, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rebar_env.geometry import Polygon
 from rebar_env.system import MultiAgentSystem
 from shield.certificate import (
-    STATUS_CELL_BOUND,
     STATUS_INFEASIBLE,
     STATUS_OPTIMAL,
     STATUS_TIME_LIMIT,
-    PairEntry,
-    StepEntry,
     StepProfile,
     offset_margin,
-    polygon_from_offsets,
     step_verified_safe,
 )
 from shield.errors import InputError, VerificationError
 from shield.network import ReLUNetwork
-from shield.verify.cells import cell_offsets
+from shield.verify.cell_steps import after_milps, cells_step, leaves_step
 from shield.verify.inputs import (
     check_directions,
     check_networks,
@@ -61,94 +58,18 @@ from shield.verify.options import (
     CELLS_DEFAULT_SECONDS,
     HIGHS_MIP_OPTIONS,
     LEAVES_DEFAULT_SECONDS,
-    LEAVES_GAP,
     METHODS,
     MIP_ABS_GAP,
     MIP_REL_GAP,
 )
 from shield.verify.pair_bounds import interval_pair_bounds, tighten_bounds
-from shield.verify.scheduler import Call, Calls, PairJob, drive_here, run_pair_jobs
+from shield.verify.results import PairResult, StepResult, empty_step
+from shield.verify.scheduler import Call, PairJob, drive_here, run_pair_jobs
 from shield.verify.search import StepSearch, StepSpec
 from shield.verify.uncertainty import Region, full_region
-from shield.verify.witnesses import member_witness, step_witnesses
+from shield.verify.witnesses import step_witnesses
 
-__all__ = [
-    "PairResult", "StepResult", "VerificationError", "cells_step", "pair_job", "step_bounds",
-    "verify_pair", "verify_system",
-]
-
-@dataclass
-class StepResult:
-    """The RBPOA of one step as the verifier found it (step 0 = one-step backprojection of the
-    collision set): the certificate's :class:`~shield.certificate.StepEntry` (:meth:`entry`) plus
-    the witnesses.
-
-    :param directions: ``(K, 2)`` directions ``c_k``.
-    :param offsets: ``K`` sound offsets, ``None`` where there is no bound (or when ``empty``).
-    :param empty: the backprojection set is empty (every MILP infeasible).
-    :param status: per direction, one of :data:`shield.certificate.STATUSES`: ``"optimal"``,
-        ``"time_limit"``, ``"infeasible"``, ``"implied"`` (no MILP: the bound implied by the
-        offsets of the two neighbouring directions, within :data:`shield.verify.search.
-        IMPLIED_TOL` of a feasible point) or ``"cell_bound"`` (``method="cells"``: a sound
-        relaxation bound, not a MILP optimum).
-    :param verified_safe: the RBPOA lies inside the collision set.
-    :param profile: sizes, timings and node counts (:class:`~shield.certificate.StepProfile`).
-    :param witnesses: per direction, the best true member of the set found
-        (:class:`shield.certificate.Witness`: a true joint state, the measurement(s) the
-        policies see, its ``c . Δ``), checked with the real policies; ``None`` if none was found.
-    """
-
-    directions: NDArray[np.float64]
-    offsets: list[float | None]
-    empty: bool
-    status: list[str]
-    verified_safe: bool
-    profile: StepProfile = field(default_factory=StepProfile)
-    witnesses: list[tuple[NDArray[np.float64], list[NDArray[np.float64]]] | None] = field(
-        default_factory=list
-    )
-
-    @property
-    def polygon(self) -> Polygon | None:
-        """The RBPOA as a :class:`Polygon` (``None`` if empty, unbounded or degenerate)."""
-        if self.empty:
-            return None
-        return polygon_from_offsets(self.directions, self.offsets)
-
-    def entry(self) -> StepEntry:
-        """The certificate's step entry (witnesses included)."""
-        witnesses = tuple(self.witnesses) if len(self.witnesses) == len(self.offsets) else None
-        return StepEntry(self.directions, tuple(self.offsets), self.empty, tuple(self.status),
-                         self.verified_safe, self.profile, witnesses)  # fmt: skip
-
-
-@dataclass
-class PairResult:
-    """All steps of one pair; :meth:`entry` is one entry of a certificate's ``pairs``.
-
-    :param agents: ``(i, j)`` with ``i < j``.
-    :param steps: one :class:`StepResult` per step.
-    :param seconds: total wall time of the pair.
-    :param verified_safe: the one-step RBPOA lies inside the collision set (Lemma 1 of the paper:
-        the pair then never collides from a non-colliding start).
-    """
-
-    agents: tuple[int, int]
-    steps: list[StepResult]
-    seconds: float
-    verified_safe: bool
-
-    def entry(self) -> PairEntry:
-        """The certificate's pair entry."""
-        return PairEntry(self.agents, tuple(s.entry() for s in self.steps), self.seconds,
-                         self.verified_safe)  # fmt: skip
-
-
-def _empty_step(D: NDArray[np.float64], **profile: Any) -> StepResult:
-    """The result of a step whose backprojection set is empty (every direction infeasible)."""
-    K = len(D)
-    return StepResult(D.copy(), [None] * K, True, [STATUS_INFEASIBLE] * K, True,
-                      StepProfile(**profile))  # fmt: skip
+__all__ = ["VerificationError", "pair_job", "step_bounds", "verify_pair", "verify_system"]
 
 
 def step_bounds(
@@ -213,7 +134,7 @@ def _milp_step(
         # no state of X can reach the target (the relative box misses X): empty
         if progress is not None:
             progress(len(D))
-        return _empty_step(D), False
+        return empty_step(D), False
     bounds, n_interval, obbt_lps = yield Call(step_bounds, (
         system, tuple(networks), i, j, target, region, next_state_in_domain, obbt, obbt_rounds,
     ))  # fmt: skip
@@ -292,187 +213,6 @@ def _milp_step(
         witnesses=witnesses,
     )
     return step, left if search.abandoned else None
-
-
-def cells_step(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    D: NDArray[np.float64],
-    target: tuple[NDArray[np.float64], NDArray[np.float64]],
-    seconds: float,
-    exact: bool = False,
-    give_up: bool = False,
-    progress: Callable[[int], Any] | None = None,
-) -> StepResult:
-    """One step by the cell verifier (:func:`shield.verify.cells.cell_offsets`), with its
-    witnesses: a job of its own (:class:`shield.verify.scheduler.Call`); ``progress`` as in
-    :func:`~shield.verify.cells.cell_offsets`. ``exact`` (``method="leaves"``): the grid only,
-    then ``seconds`` per direction of the search with exact leaves
-    (:mod:`shield.verify.cell_exact`; ``give_up``: it stops at the first direction that does not
-    close in time); else ``seconds`` of refinement."""
-    if exact:
-        res = cell_offsets(system, networks, i, j, D, target, max_rounds=0, exact_seconds=seconds,
-                           exact_give_up=give_up, progress=progress)  # fmt: skip
-    else:
-        res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds,
-                           progress=progress)  # fmt: skip
-    K = len(D)
-    timing = dict(seconds_milp=(res.seconds / K,) * K, seconds_wall_milp=res.seconds)
-    if res.empty:
-        return _empty_step(D, nodes=(0,) * K, **timing)
-    offsets: list[float | None] = [float(b - offset_margin(b)) for b in res.offsets]
-    members = tuple(float(v) if np.isfinite(v) else None for v in res.members_min)
-    witnesses = [
-        None if m is None else member_witness(system, networks, i, j, D[k], m[0], m[1], target)
-        for k, m in enumerate(res.members or (None,) * K)
-    ]
-    return StepResult(
-        directions=D.copy(), offsets=offsets, empty=False, status=[STATUS_CELL_BOUND] * K,
-        verified_safe=step_verified_safe(system.collision, D, offsets, False),
-        profile=StepProfile(nodes=(res.pairs,) * K, members_min=members, **timing),
-        witnesses=witnesses,
-    )  # fmt: skip
-
-
-def leaves_part(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    D: NDArray[np.float64],
-    target: tuple[NDArray[np.float64], NDArray[np.float64]],
-    seconds: float,
-    give_up: bool = False,
-    progress: Callable[[int], Any] | None = None,
-) -> tuple[int, StepResult]:
-    """``method="leaves"`` (and ``"auto"`` after its MILPs gave up, with ``give_up``):
-    :func:`cells_step` with ``exact=True`` over one part ``D`` of a step's directions, with the id
-    of the process that ran it."""
-    step = cells_step(system, networks, i, j, D, target, seconds, True, give_up, progress)
-    return os.getpid(), step
-
-
-def _joined_parts(
-    system: MultiAgentSystem, i: int, j: int, D: NDArray[np.float64],
-    done: list[tuple[int, StepResult]],
-) -> StepResult:  # fmt: skip
-    """``method="leaves"``: the step of the directions ``D`` from its parts' steps (contiguous
-    runs of ``D``, in order, each with the process that solved its node MILPs)."""
-    parts = [p for _, p in done]
-    if all(p.empty for p in parts):
-        return _empty_step(D, nodes=(0,) * len(D))
-    if any(p.empty for p in parts):
-        raise VerificationError(
-            f"pair ({i}, {j}): one part of the directions found the set empty while another "
-            "found a member; no sound result"
-        )
-    offsets = [o for p in parts for o in p.offsets]
-    prof = [p.profile for p in parts]
-    profile = StepProfile(
-        seconds_milp=tuple(t for p in prof for t in p.seconds_milp),
-        nodes=tuple(n for p in prof for n in p.nodes),
-        seconds_wall_milp=max(p.seconds_wall_milp for p in prof),
-        members_min=tuple(m for p in prof for m in (p.members_min or ())),
-        processes=len({pid for pid, _ in done}),
-    )  # fmt: skip
-    return StepResult(
-        directions=D.copy(), offsets=offsets, empty=False,
-        status=[st for p in parts for st in p.status],
-        verified_safe=step_verified_safe(system.collision, D, offsets, False), profile=profile,
-        witnesses=[w for p in parts for w in p.witnesses],
-    )  # fmt: skip
-
-
-def _leaves_step(
-    system: MultiAgentSystem,
-    networks: Sequence[ReLUNetwork],
-    i: int,
-    j: int,
-    D: NDArray[np.float64],
-    target: tuple[NDArray[np.float64], NDArray[np.float64]],
-    todo: NDArray[np.int64],
-    seconds: float,
-    seeds: int,
-    progress: Callable[[int], Any] | None,
-    ticked_here: set[int] | None = None,
-) -> Generator[Calls, Any, StepResult]:
-    """The exact leaves over the directions ``todo`` of ``D`` (``seconds`` per direction), in
-    contiguous parts, one per worker (each part's search is its own), as a step of all of ``D``
-    (no offset outside ``todo``).
-
-    :param ticked_here: ``method="auto"``: it gives up at a part's first direction that does not
-        close in time, and reports to ``progress`` only the directions of this set (those the
-        MILPs left); ``None`` (``method="leaves"``): it runs every direction and reports all.
-    """
-    parts = np.array_split(todo, max(1, min(int(seeds), len(todo))))
-    auto = ticked_here is not None
-    calls = tuple(
-        Call(leaves_part, (system, tuple(networks), i, j, D[ks], target, seconds, auto),
-             progress=progress,
-             ticks=sum(int(k) in ticked_here for k in ks) if auto else len(ks))
-        for ks in parts
-    )  # fmt: skip
-    sub = _joined_parts(system, i, j, D[todo], (yield Calls(calls)))
-    K = len(D)
-    if len(todo) == K:
-        return sub
-    if sub.empty:  # no state reaches the target: empty in every direction
-        return _empty_step(D, nodes=(0,) * K)
-    offsets: list[float | None] = [None] * K
-    status, witnesses = [STATUS_TIME_LIMIT] * K, [None] * K
-    for n, k in enumerate(todo):
-        offsets[k], status[k], witnesses[k] = sub.offsets[n], sub.status[n], sub.witnesses[n]
-    return StepResult(
-        directions=D.copy(), offsets=offsets, empty=sub.empty, status=status,
-        verified_safe=False, profile=sub.profile, witnesses=witnesses,
-    )  # fmt: skip
-
-
-def _closed(step: StepResult, todo: NDArray[np.int64]) -> bool:
-    """Every direction of ``todo`` has an offset within the leaves' gap (1e-3) of its witness
-    (what the leaves close a direction to)."""
-    if step.empty:
-        return True
-    offsets, witnesses = step.offsets, step.witnesses
-    return all(offsets[k] is not None and witnesses[k] is not None
-               and witnesses[k].value - offsets[k] <= LEAVES_GAP for k in todo)  # fmt: skip
-
-
-def _larger_bounds(
-    system: MultiAgentSystem, i: int, j: int, milp: StepResult, cells: StepResult
-) -> StepResult:
-    """``method="auto"``: per direction, the larger of two sound offsets (a MILP's, optimal or
-    stopped by its time limit, and the cell bound) with its status, and the better witness (the
-    smaller ``c . Δ``: both are checked true members)."""
-    if cells.empty:
-        if any(w is not None for w in milp.witnesses):
-            raise VerificationError(
-                f"pair ({i}, {j}): the cell verifier found the set empty while the MILPs found a "
-                "member; no sound result"
-            )
-        return cells
-    offsets, status, witnesses, members = [], [], [], []
-    for k in range(len(milp.offsets)):
-        m, c = milp.offsets[k], cells.offsets[k]
-        use_cell = c is not None and (m is None or c > m)
-        offsets.append(c if use_cell else m)
-        status.append(STATUS_CELL_BOUND if use_cell else milp.status[k])
-        pair = [w for w in (milp.witnesses[k], cells.witnesses[k]) if w is not None]
-        best = min(pair, key=lambda w: w.value) if pair else None
-        witnesses.append(best)
-        members.append(None if best is None else best.value)
-    prof = milp.profile
-    profile = StepProfile(**{**prof.__dict__, "members_min": tuple(members),
-                             "seconds_wall_milp": prof.seconds_wall_milp
-                             + cells.profile.seconds_wall_milp})  # fmt: skip
-    return StepResult(
-        directions=milp.directions, offsets=offsets, empty=False, status=status,
-        verified_safe=step_verified_safe(system.collision, milp.directions, offsets, False),
-        profile=profile, witnesses=witnesses,
-    )  # fmt: skip
-
 
 def verify_pair(
     system: MultiAgentSystem,
@@ -598,7 +338,7 @@ def pair_job(
     for _ in range(steps):
         if results and results[-1].empty:
             # nothing reaches an empty set: the next backprojection set is empty too
-            results.append(_empty_step(D))
+            results.append(empty_step(D))
             if progress is not None:
                 progress(len(D))
             continue
@@ -608,8 +348,8 @@ def pair_job(
                              progress=progress, ticks=len(D))  # fmt: skip
         elif method == "leaves":
             seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else time_limit
-            res = yield from _leaves_step(system, networks, i, j, D, target, np.arange(len(D)),
-                                          seconds, seeds, progress)  # fmt: skip
+            res = yield from leaves_step(system, networks, i, j, D, target, np.arange(len(D)),
+                                         seconds, seeds, progress)  # fmt: skip
         else:
             auto = method == "auto"
             res, left = yield from _milp_step(
@@ -621,27 +361,11 @@ def pair_job(
                 progress=progress, give_up=AUTO_GIVE_UP if auto else None,
             )  # fmt: skip
             if auto and left is not None:
-                # the exact leaves on every direction without an exact MILP, each part stopping
-                # at its first direction that does not close in time
-                todo = np.array([k for k, st in enumerate(res.status) if st == STATUS_TIME_LIMIT])
-                if len(todo):
-                    seconds = auto_leaves_seconds
-                    if seconds is None:  # as many times the MILPs' limit as the defaults are
-                        seconds = LEAVES_DEFAULT_SECONDS if time_limit is None else \
-                            time_limit * LEAVES_DEFAULT_SECONDS / AUTO_MILP_SECONDS  # fmt: skip
-                    leaves = yield from _leaves_step(
-                        system, networks, i, j, D, target, todo, seconds, seeds, progress,
-                        set(left),
-                    )  # fmt: skip
-                    res = _larger_bounds(system, i, j, res, leaves)
-                if not _closed(res, todo):  # the cell bound too, where it is larger
-                    seconds = auto_cells_seconds
-                    if seconds is None:  # at most what the step's MILPs could have taken
-                        milp_seconds = AUTO_MILP_SECONDS if time_limit is None else time_limit
-                        seconds = min(CELLS_DEFAULT_SECONDS, len(D) * milp_seconds)
-                    cells = yield Call(cells_step, (system, tuple(networks), i, j, D, target,
-                                                    seconds))  # fmt: skip
-                    res = _larger_bounds(system, i, j, res, cells)
+                res = yield from after_milps(
+                    system, networks, i, j, D, target, res, left, time_limit=time_limit,
+                    auto_leaves_seconds=auto_leaves_seconds,
+                    auto_cells_seconds=auto_cells_seconds, seeds=seeds, progress=progress,
+                )  # fmt: skip
         results.append(res)
         keep = [k for k, o in enumerate(res.offsets) if o is not None]
         # next target: {Δ : c_k . Δ >= o_k}  <=>  -c_k . Δ <= -o_k  (unbounded directions dropped)

@@ -15,7 +15,8 @@ import pytest
 
 from rebar_env.scenarios import make_scenario
 from shield.network import load_network
-from shield.verify.rebar import PairResult, verify_pair
+from shield.verify.rebar import verify_pair
+from shield.verify.results import PairResult
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 REFERENCE = SHARED / "reference"

@@ -18,7 +18,7 @@ from shield.certificate import (
     step_verified_safe,
     write_certificate,
 )
-from shield.verify.rebar import PairResult, StepResult
+from shield.verify.results import PairResult, StepResult
 
 from .test_encoding import _random_nets
 
