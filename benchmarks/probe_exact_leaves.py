@@ -53,6 +53,7 @@ from shield.verify import cells
 from shield.verify.cell_boxes import AgentCells
 from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members, member_pieces
+from shield.verify.cell_steps import leaves_grid_width
 from shield.verify.rebar import MIP_ABS_GAP, MIP_REL_GAP
 from shield.verify.search import DirectionSolver
 from shield.verify.uncertainty import noise_radius
@@ -281,7 +282,8 @@ def milps(part: tuple[int, int], every: int, rounds: int) -> None:
     cell_exact.DirectionSolver, LeafLPs.node_model = Timed, timed_model
     t0 = time.perf_counter()
     try:
-        res = cells.cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=120.0)
+        res = cells.cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=120.0,
+                                 initial_width=leaves_grid_width(target))  # as the verifier
     finally:
         cell_exact.DirectionSolver, LeafLPs.node_model = base, node_model
     rows = [r for r in rows if "run" in r]

@@ -22,19 +22,22 @@ from shield.certificate import (
 )
 from shield.errors import VerificationError
 from shield.network import ReLUNetwork
+from shield.verify.cell_leaves import target_box
 from shield.verify.cells import cell_offsets
 from shield.verify.options import (
     AUTO_MILP_SECONDS,
     CELLS_DEFAULT_SECONDS,
     LEAVES_DEFAULT_SECONDS,
     LEAVES_GAP,
+    LEAVES_GRID_SPANS,
 )
 from shield.verify.results import StepResult, empty_step
 from shield.verify.scheduler import Call, Calls
 from shield.verify.witnesses import member_witness
 
 __all__ = [
-    "after_milps", "cells_step", "closed_to_gap", "larger_bounds", "leaves_part", "leaves_step",
+    "after_milps", "cells_step", "closed_to_gap", "larger_bounds", "leaves_grid_width",
+    "leaves_part", "leaves_step",
 ]
 
 
@@ -58,7 +61,8 @@ def cells_step(
     close in time); else ``seconds`` of refinement."""
     if exact:
         res = cell_offsets(system, networks, i, j, D, target, max_rounds=0, exact_seconds=seconds,
-                           exact_give_up=give_up, progress=progress)  # fmt: skip
+                           exact_give_up=give_up, progress=progress,
+                           initial_width=leaves_grid_width(target))  # fmt: skip
     else:
         res = cell_offsets(system, networks, i, j, D, target, time_limit=seconds,
                            progress=progress)  # fmt: skip
@@ -78,6 +82,13 @@ def cells_step(
         profile=StepProfile(nodes=(res.pairs,) * K, members_min=members, **timing),
         witnesses=witnesses,
     )  # fmt: skip
+
+
+def leaves_grid_width(target: tuple[NDArray[np.float64], NDArray[np.float64]]) -> float:
+    """The side of ``method="leaves"``'s first grid for ``target`` ``(H, d)``:
+    :data:`~shield.verify.options.LEAVES_GRID_SPANS` times the target box's shorter side."""
+    lo, hi = target_box(np.asarray(target[0], float), np.asarray(target[1], float))
+    return max(1e-3, LEAVES_GRID_SPANS * float(np.min(hi - lo)))
 
 
 def leaves_part(

@@ -30,6 +30,7 @@ __all__ = [
     "LEAF_SECONDS",
     "LEAVES_DEFAULT_SECONDS",
     "LEAVES_GAP",
+    "LEAVES_GRID_SPANS",
     "HIGHS_MIP_OPTIONS",
     "METHODS",
     "MIP_ABS_GAP",
@@ -76,6 +77,16 @@ direction a best-first search whose leaves are the pair's MILP over one node
 CELLS_DEFAULT_SECONDS = 60.0
 """Seconds per step of ``method="cells"`` when no ``time_limit`` is given (and of the cell bound
 of ``method="auto"``)."""
+LEAVES_GRID_SPANS = 1.5
+"""``method="leaves"``: the side of the cell search's first grid over each agent's positions, in
+units of the target box's shorter side (on ``vector-field-10``: 3 m, a grid of 7 x 7 cells of
+2.86 m). A node's model bounds the policies over its position boxes cut by the target and the
+MILP's cutoff (:func:`shield.verify.cell_leaves.cut_positions`), so a coarse node keeps few
+binaries where it matters, and one MILP proves for a whole block of absolute positions what the
+1 m grid proved cell pair by cell pair. On pair (0, 1) of ``vector-field-10``, the two
+20-direction parts as workers run them: 735 node MILPs and 246.6 s in all against 2,358 and
+310.9 s with cells of half the target's side (1 m), 284.1 s with 2 m; coarser (4 m) is slower
+again, its exact leaves costing seconds each (docs/benchmarks.md)."""
 LEAF_SECONDS = 10.0
 """``method="leaves"``: seconds of one node's MILP (:mod:`shield.verify.cell_exact`). On
 ``vector-field-10`` leaves of 1 s stop and split so often that a direction takes 2-5x longer than
