@@ -106,9 +106,9 @@ MILPs the same two options give 0.99x and 0.98x (``bench_highs_options.py --sets
 current,+nofj-noac``), within noise, so the direction MILPs keep :data:`HIGHS_MIP_OPTIONS`."""
 LEAVES_DEFAULT_SECONDS = 120.0
 """Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On pair (0, 1)
-of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 314
-core-seconds on a 2-core machine of 2026-12-24, 8 a direction on average
-(docs/benchmarks.md)."""
+of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 313
+core-seconds on a 2-core machine of 2026-12-24 (in an hour when the tree before the coarser
+grid took 437), 8 a direction on average (docs/benchmarks.md)."""
 LEAVES_GAP = 1e-3
 """How close to its witness (the best true member found) the exact leaves close a direction, and
 where the cell search stops (:func:`shield.verify.cells.cell_offsets`)."""
