@@ -85,8 +85,9 @@ MILP's cutoff (:func:`shield.verify.cell_leaves.cut_positions`), so a coarse nod
 binaries where it matters, and one MILP proves for a whole block of absolute positions what the
 1 m grid proved cell pair by cell pair. On pair (0, 1) of ``vector-field-10``, the two
 20-direction parts as workers run them: 735 node MILPs and 246.6 s in all against 2,358 and
-310.9 s with cells of half the target's side (1 m), 284.1 s with 2 m; coarser (4 m) is slower
-again, its exact leaves costing seconds each (docs/benchmarks.md)."""
+310.9 s with cells of half the target's side (1 m), 284.1 s with 2 m; on part 20:40, cells of
+3.33 m and 4 m took 183.8 s and 153.7 s against 97.9 s, their exact leaves costing seconds each
+(docs/benchmarks.md)."""
 LEAF_SECONDS = 10.0
 """``method="leaves"``: seconds of one node's MILP (:mod:`shield.verify.cell_exact`). On
 ``vector-field-10`` leaves of 1 s stop and split so often that a direction takes 2-5x longer than
