@@ -21,8 +21,12 @@ fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per
   decide); *stopped*, its bound is the dual bound and the node is split.
 
 A direction ends when every open node that is not exact lies within ``gap`` of the best member,
-or at its share of the time budget. The directions go in :func:`direction_order` (the ends of
-the run, then halving), and before each one every node's bound is raised by what the done
+or when it has used its seconds: CPU seconds of the thread that runs the search and its MILPs
+(``time.thread_time``; HiGHS runs in it, with one thread). Other jobs on the machine then do
+not change where a direction stops (by the wall clock, two runs side by side on 2 cores made
+``method="auto"`` give up on pairs that close alone; docs/benchmarks.md), and numpy's BLAS
+threads do not count. The directions go in :func:`direction_order` (the ends of the run, then
+halving), and before each one every node's bound is raised by what the done
 directions proved about it (:func:`implied_node_bounds`: a node that could not beat the member
 at 0 and 18 degrees rarely can at 9), so most nodes never need a MILP twice. All done directions
 count, not only the nearest on each side: a farther one's proof above its member can bound a
@@ -135,7 +139,8 @@ def close_directions(
     :param members: the best true member per direction (new members are offered to it).
     :param pieces: the pair's linear pieces (:func:`shield.verify.cell_members.member_pieces`)
         to polish each exact leaf's point into a member; ``None``: offer the point only.
-    :param seconds: seconds per direction.
+    :param seconds: CPU seconds of this thread per direction (``time.thread_time``; a node
+        MILP's own limit, ``leaf_seconds`` or what is left of these, is HiGHS's wall time).
     :param leaf_seconds: seconds of each node's MILP
         (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param gap: a direction ends when no open node that is not exact lies more than this below
@@ -156,7 +161,7 @@ def close_directions(
     finished: list[int] = []
     order = direction_order(D)
     for k in order:
-        c, t0 = D[k], time.perf_counter()
+        c, t0 = D[k], time.thread_time()
         # the two ends come first, with no done neighbour: a proof above the member costs
         # every node near it there more than the margin saves later (module docstring)
         m_k = 0.0 if k in order[:2] else margin
@@ -170,7 +175,7 @@ def close_directions(
             )  # fmt: skip
             report.implied += int(np.sum(implied > pairs.lb[:, k]))
             pairs.lb[:, k] = np.maximum(pairs.lb[:, k], implied)
-        while pairs.n_alive and time.perf_counter() - t0 < seconds:
+        while pairs.n_alive and time.thread_time() - t0 < seconds:
             lb, best = pairs.lb[:, k], float(members.value[k])
             close = _closing_gap(gap, best)
             n = _lowest_open(lb, pairs.pi, pairs.pj, exact)
@@ -186,7 +191,7 @@ def close_directions(
                 lb[n] = got[0]
                 if got[0] >= best - close:
                     continue
-            left = seconds - (time.perf_counter() - t0)
+            left = seconds - (time.thread_time() - t0)
             if left <= 0.0:
                 break
             # no member yet: the node's whole MILP (infeasible then means the node is empty)
@@ -225,7 +230,7 @@ def close_directions(
         finished.append(k)
         if progress is not None:
             progress(1)
-        if give_up and not closed and time.perf_counter() - t0 >= seconds:
+        if give_up and not closed and time.thread_time() - t0 >= seconds:
             report.gave_up = True
             break
     report.seconds = time.perf_counter() - t_all

@@ -106,7 +106,9 @@ bounds) they take 0.89-0.90x the seconds, in two interleaved rounds. On the refe
 MILPs the same two options give 0.99x and 0.98x (``bench_highs_options.py --sets
 current,+nofj-noac``), within noise, so the direction MILPs keep :data:`HIGHS_MIP_OPTIONS`."""
 LEAVES_DEFAULT_SECONDS = 120.0
-"""Seconds per direction of ``method="leaves"`` when no ``time_limit`` is given. On pair (0, 1)
+"""CPU seconds of the worker per direction of ``method="leaves"`` (and of ``"auto"``'s exact
+leaves) when no ``time_limit`` is given (:func:`shield.verify.cell_exact.close_directions`). On
+pair (0, 1)
 of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 313
 core-seconds on a 2-core machine of 2026-12-24 (in an hour when the tree before the coarser
 grid took 437), 8 a direction on average (docs/benchmarks.md)."""

@@ -270,11 +270,11 @@ def verify_pair(
         ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused) or ``"leaves"`` (the cells'
         grid, then per direction a best-first search over its nodes whose leaves are the pair's
         MILP over one node, :mod:`shield.verify.cell_exact`: the cell bound raised until it is
-        within 1e-3 of a witness; ``time_limit`` is the seconds per direction, default
+        within 1e-3 of a witness; ``time_limit`` is the CPU seconds per direction, default
         ``LEAVES_DEFAULT_SECONDS``; offsets are ``"cell_bound"``).
     :param auto_cells_seconds: ``method="auto"``: seconds of a step's cell bound (default: the
         directions times the MILP time limit, at most ``CELLS_DEFAULT_SECONDS``).
-    :param auto_leaves_seconds: ``method="auto"``: seconds per direction of the exact leaves
+    :param auto_leaves_seconds: ``method="auto"``: CPU seconds per direction of the exact leaves
         (default ``LEAVES_DEFAULT_SECONDS``, 120, or with ``time_limit`` given, that many times
         ``time_limit / AUTO_MILP_SECONDS``: four times the MILPs' limit).
     :raises InputError: a bad input (naming the field).

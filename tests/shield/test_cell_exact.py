@@ -3,6 +3,8 @@ nodes (:mod:`shield.verify.cell_exact`)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,9 @@ from rebar_env.geometry import unit_directions
 from rebar_env.scenarios import make_scenario
 from shield.certificate import STATUS_CELL_BOUND, offset_margin
 from shield.network import ReLUNetwork
+from shield.verify import cells
 from shield.verify.cell_exact import PROOF_MARGIN
+from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cells import cell_offsets
 from shield.verify.rbpua import rbpua_samples
 from shield.verify.rebar import pair_job, verify_pair
@@ -101,6 +105,30 @@ def test_leaves_give_up_at_the_first_direction_that_does_not_close():
     for res in runs.values():
         off = np.array([b - offset_margin(b) for b in res.offsets])
         assert res.stopped_by == "time_limit" and np.all(off <= exact + 2e-6), off - exact
+
+
+def test_a_direction_counts_the_cpu_seconds_of_its_thread_not_the_wall(monkeypatch):
+    """Wall time in which the search's thread does not run (another job holding the core; here a
+    sleep longer than a direction's whole budget, in the first node LP) does not count toward a
+    direction's seconds: every direction still closes and the search does not give up. With the
+    wall clock it gave up at the first direction."""
+    system = make_scenario("rvo-pair-si").system
+    nets = _own_agent_nets(5)
+    D = unit_directions(4)
+    target = (system.collision.H, system.collision.d)
+    seconds, slept = 4.0, []
+
+    class BlockedOnce(LeafLPs):
+        def bound(self, *args, **kwargs):
+            if not slept:
+                time.sleep(seconds + 0.2)
+                slept.append(True)
+            return super().bound(*args, **kwargs)
+
+    monkeypatch.setattr(cells, "LeafLPs", BlockedOnce)
+    res = cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=seconds,
+                       exact_give_up=True)  # fmt: skip
+    assert slept and not res.exact.gave_up and res.exact.closed == len(D)
 
 
 @pytest.mark.slow

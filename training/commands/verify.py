@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds per MILP (a stopped MILP still gives a sound, looser bound; default: "
         "30 with --method auto, whose exact leaves then get 4x this a direction, none with "
         "milp); with --method cells, seconds per step (default 60); with --method leaves, "
-        "seconds per direction (default 120)",
+        "CPU seconds of the worker per direction (default 120)",
     )
     parser.add_argument(
         "--method",
