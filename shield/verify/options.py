@@ -108,9 +108,8 @@ current,+nofj-noac``), within noise, so the direction MILPs keep :data:`HIGHS_MI
 LEAVES_DEFAULT_SECONDS = 120.0
 """CPU seconds of the worker per direction of ``method="leaves"`` (and of ``"auto"``'s exact
 leaves) when no ``time_limit`` is given (:func:`shield.verify.cell_exact.close_directions`). On
-pair (0, 1)
-of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in 313
-core-seconds on a 2-core machine of 2026-12-24 (in an hour when the tree before the coarser
+pair (0, 1) of ``vector-field-10`` with the paper's policies the 40 directions close to 1e-3 in
+313 core-seconds on a 2-core machine of 2026-12-24 (in an hour when the tree before the coarser
 grid took 437), 8 a direction on average (docs/benchmarks.md)."""
 LEAVES_GAP = 1e-3
 """How close to its witness (the best true member found) the exact leaves close a direction, and
