@@ -47,7 +47,7 @@ __all__ = ["LeafLPs", "LeafReport", "cut_positions", "target_box"]
 class LeafReport:
     """What the LP phase did over a search: LPs solved, node models built, nodes proved empty,
     (node, direction) bounds raised, and raised to the best member known or above (``closed``),
-    seconds."""
+    CPU seconds of the thread (``time.thread_time``)."""
 
     lps: int = 0
     models: int = 0
@@ -230,7 +230,7 @@ class LeafLPs:
         """Sound lower bounds on ``min c_k . (p_j - p_i)`` over node ``(a, b)`` for the
         directions ``ks`` (``-inf`` where the LP gave none), or ``None``: the node's LP is
         infeasible, so no state of the node reaches the target (in any direction)."""
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         entry = self._entry(ci, cj, a, b, len(D))
         out = np.full(len(ks), -np.inf)
         if entry is None:
@@ -247,7 +247,7 @@ class LeafLPs:
             if status == highspy.HighsModelStatus.kInfeasible:
                 self._cache[(int(a), int(b))] = None
                 self.report.infeasible += 1
-                self.report.seconds += time.perf_counter() - t0
+                self.report.seconds += time.thread_time() - t0
                 return None
             done[k] = True
             if status != highspy.HighsModelStatus.kOptimal:
@@ -257,7 +257,7 @@ class LeafLPs:
             cost[cols] = 0.0
             if np.isfinite(bnd):
                 out[n] = bnd - (BOUND_ABS_TOL + BOUND_REL_TOL * abs(bnd))
-        self.report.seconds += time.perf_counter() - t0
+        self.report.seconds += time.thread_time() - t0
         return out
 
     def done(self, a: int, b: int, K: int) -> NDArray[np.bool_]:
@@ -276,7 +276,7 @@ class LeafLPs:
         ones the next round would split), most deciding first, each bounded by its LP in those
         directions (the ones not bounded by it yet); raise their bounds, close the empty ones.
 
-        :param deadline: ``time.perf_counter()`` value to stop at (the bounds stay sound).
+        :param deadline: ``time.thread_time()`` value to stop at (the bounds stay sound).
         :param level: ``(K,)`` per direction, the bound at or below which a node decides.
         :param useful: bound each chosen node in every direction where it can still beat the
             best member known (``lb <= pairs.upper``), so that a node closed in all of them is
@@ -292,7 +292,7 @@ class LeafLPs:
         cand = cand[np.argsort(np.min(lb[cand] - level, axis=1))]
         solved, empty = 0, []
         for n in cand:
-            if time.perf_counter() > deadline:
+            if time.thread_time() > deadline:
                 break
             a, b = int(pairs.pi[n]), int(pairs.pj[n])
             want = (lb[n] <= pairs.upper) if useful else below[n]

@@ -248,7 +248,9 @@ def cell_offsets(
     :param j: second agent; ``Δ = p_j - p_i``.
     :param directions: ``(K, 2)`` directions ``c_k``.
     :param target: ``(H, d)``: the target ``H Δ' <= d`` (a bounded polygon).
-    :param time_limit: seconds for the refinement (the result is sound whenever it stops).
+    :param time_limit: CPU seconds of this thread for the refinement (``time.thread_time``, as
+        :func:`~shield.verify.cell_exact.close_directions` counts its budget: other jobs on the
+        machine do not change where it stops; the result is sound whenever it stops).
     :param max_rounds: stop after this many refinement rounds (``None``: no limit).
     :param initial_width: side of the first grid over the positions (default: half the width of
         the target's bounding box).
@@ -275,7 +277,8 @@ def cell_offsets(
         for every direction, trusting HiGHS's infeasibility as the bound tightening does;
         otherwise the rigorous weak-duality bound raises the node's bound in those directions.
         Runs under the same ``time_limit``.
-    :param lp_share: the LP phase runs while its seconds are below this share of the time spent.
+    :param lp_share: the LP phase runs while its CPU seconds are below this share of the
+        refinement's.
     :param lp_after: see ``lp_leaves``.
     :param lp_useful: the LP phase bounds each chosen node in every direction where it can still
         beat a member (so that it can be pruned), not only in the ones it decides.
@@ -294,7 +297,7 @@ def cell_offsets(
         MILP per direction moves with the search; with ``exact_seconds``, one per direction
         closed by the exact search instead.
     """
-    t0 = time.perf_counter()
+    t_wall, t0 = time.perf_counter(), time.thread_time()  # the budget: this thread's CPU
     D = np.asarray(directions, dtype=np.float64)
     H, d = np.asarray(target[0], dtype=np.float64), np.asarray(target[1], dtype=np.float64)
     t_lo, t_hi = target_box(H, d)
@@ -327,8 +330,8 @@ def cell_offsets(
             reported = done
 
     while pairs.n_alive:
-        report(min(len(D) - 1, int(len(D) * (time.perf_counter() - t0) / time_limit)))
-        if time.perf_counter() - t0 > time_limit:
+        report(min(len(D) - 1, int(len(D) * (time.thread_time() - t0) / time_limit)))
+        if time.thread_time() - t0 > time_limit:
             stopped_by = "time_limit"
             break
         if max_rounds is not None and rounds >= max_rounds:
@@ -339,7 +342,7 @@ def cell_offsets(
             np.isfinite(pairs.upper), pairs.upper - low, 1.0))  # fmt: skip
         if leaves is not None and rounds >= lp_after:
             # first bound the nodes the round would split by their LPs, within the LP's share
-            now = time.perf_counter()
+            now = time.thread_time()
             spare = (lp_share * (now - t0) - leaves.report.seconds) / max(1e-9, 1.0 - lp_share)
             if spare > 0.0:
                 leaves.tighten(pairs, min(t0 + time_limit, now + max(0.2, spare)), level,
@@ -391,6 +394,6 @@ def cell_offsets(
                                                                        strict=True))  # fmt: skip
     return CellSearchResult(
         offsets, pairs.upper.copy(), empty, (len(cells[0]), len(cells[1])), pairs.n_alive,
-        rounds, time.perf_counter() - t0, stopped_by, best,
+        rounds, time.perf_counter() - t_wall, stopped_by, best,
         None if leaves is None else leaves.report, exact,
     )  # fmt: skip

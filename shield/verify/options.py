@@ -75,8 +75,8 @@ largest per direction; ``"leaves"``: the cell search's grid, then per
 direction a best-first search whose leaves are the pair's MILP over one node
 (:mod:`shield.verify.cell_exact`) (:func:`shield.verify.rebar.verify_pair`)."""
 CELLS_DEFAULT_SECONDS = 60.0
-"""Seconds per step of ``method="cells"`` when no ``time_limit`` is given (and of the cell bound
-of ``method="auto"``)."""
+"""CPU seconds of the worker per step of ``method="cells"`` when no ``time_limit`` is given (and
+of the cell bound of ``method="auto"``; ``time.thread_time`` as the exact leaves count theirs)."""
 LEAVES_GRID_SPANS = 1.5
 """``method="leaves"``: the side of the cell search's first grid over each agent's positions, in
 units of the target box's shorter side (on ``vector-field-10``: 3 m, a grid of 7 x 7 cells of
@@ -142,7 +142,7 @@ class VerifyOptions:
         default :data:`AUTO_MILP_SECONDS`; when :data:`AUTO_GIVE_UP` of them in a row stop there,
         the exact leaves and, where they do not close, the step's cell bound), ``"milp"``
         (exact, no time limit unless given), ``"cells"`` (:mod:`shield.verify.cells`;
-        ``time_limit`` is then the seconds per step) or ``"leaves"``
+        ``time_limit`` is then the CPU seconds per step) or ``"leaves"``
         (:mod:`shield.verify.cell_exact`; ``time_limit`` is the seconds per direction).
     """
 

@@ -266,7 +266,7 @@ def verify_pair(
         ``"cells"``
         (:func:`shield.verify.cells.cell_offsets`: cells of each agent's own state and noise,
         sound but looser, for policies that mostly look at their own agent, such as the
-        vector-field ones; ``time_limit`` is then the seconds per step, default
+        vector-field ones; ``time_limit`` is then the CPU seconds of the worker per step, default
         ``CELLS_DEFAULT_SECONDS``, and the MILP options are unused) or ``"leaves"`` (the cells'
         grid, then per direction a best-first search over its nodes whose leaves are the pair's
         MILP over one node, :mod:`shield.verify.cell_exact`: the cell bound raised until it is

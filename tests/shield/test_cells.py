@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from rebar_env.geometry import Polygon, unit_directions
 from rebar_env.scenarios import make_scenario
 from shield.certificate import STATUS_CELL_BOUND
 from shield.network import ReLUNetwork, load_network
+from shield.verify import cells
 from shield.verify.bounds import interval_bounds
 from shield.verify.cell_boxes import clipped_support_network
 from shield.verify.cells import cell_offsets
@@ -92,6 +95,28 @@ def test_cell_members_without_their_local_search(reference):
     searched = cell_offsets(system, nets, 0, 1, D, target, **kw)
     assert np.all(searched.members_min <= plain.members_min + 1e-12)
     assert np.sum(searched.members_min < plain.members_min - 1e-3) >= 5
+
+
+def test_the_time_limit_counts_the_cpu_seconds_of_the_thread_not_the_wall(reference, monkeypatch):
+    """Wall time in which the search's thread does not run (another job holding the core; here a
+    sleep past the whole time limit in the first split) does not count toward the refinement's
+    seconds: it still runs its rounds. With the wall clock it stopped at its time limit after
+    the first round."""
+    system, nets, D, _ = reference_case(reference, "double_integrator_epoch15")
+    time_limit, slept = 4.0, []
+    split = cells._PairNodes.split
+
+    def blocked_once(self, nodes):
+        if not slept:
+            time.sleep(time_limit + 0.2)
+            slept.append(True)
+        return split(self, nodes)
+
+    monkeypatch.setattr(cells._PairNodes, "split", blocked_once)
+    res = cell_offsets(system, nets, 0, 1, D, (system.collision.H, system.collision.d),
+                       time_limit=time_limit, samples=20_000, max_rounds=3)  # fmt: skip
+    assert slept and res.seconds > time_limit
+    assert res.rounds == 3 and res.stopped_by in ("rounds", "gap"), (res.rounds, res.stopped_by)
 
 
 @pytest.fixture(scope="module")

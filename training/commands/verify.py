@@ -79,8 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seconds per MILP (a stopped MILP still gives a sound, looser bound; default: "
         "30 with --method auto, whose exact leaves then get 4x this a direction, none with "
-        "milp); with --method cells, seconds per step (default 60); with --method leaves, "
-        "CPU seconds of the worker per direction (default 120)",
+        "milp); with --method cells, CPU seconds of the worker per step (default 60); with "
+        "--method leaves, CPU seconds of the worker per direction (default 120)",
     )
     parser.add_argument(
         "--method",
