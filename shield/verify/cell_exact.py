@@ -59,6 +59,7 @@ from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members
 from shield.verify.options import (
     LEAF_MIP_OPTIONS,
+    LEAF_OBBT_BINARIES,
     LEAF_SECONDS,
     LEAVES_GAP,
     MIP_ABS_GAP,
@@ -107,6 +108,7 @@ class ExactReport:
 
     milps: int = 0
     infeasible: int = 0
+    obbt_infeasible: int = 0
     exact: int = 0
     stopped: int = 0
     lps: int = 0
@@ -126,6 +128,7 @@ def close_directions(
     leaf_seconds: float = LEAF_SECONDS,
     gap: float = LEAVES_GAP,
     margin: float = PROOF_MARGIN,
+    obbt_binaries: int | None = LEAF_OBBT_BINARIES,
     give_up: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> ExactReport:
@@ -148,6 +151,9 @@ def close_directions(
         recorded offset lies within ``gap`` of its witness.
     :param margin: how far above the best member a node's MILP proves its bound, after the
         first two directions (:data:`PROOF_MARGIN`; ``0``: at the member everywhere).
+    :param obbt_binaries: a node MILP of at least this many binaries first has its neuron
+        bounds tightened by LPs (:data:`~shield.verify.options.LEAF_OBBT_BINARIES`; ``None``:
+        never).
     :param give_up: stop after the first direction that ends at its time limit more than ``gap``
         below its member (``method="auto"``: the search is not going to close these policies'
         directions in time; the directions left keep their bounds so far, sound as ever, and
@@ -197,7 +203,12 @@ def close_directions(
             # no member yet: the node's whole MILP (infeasible then means the node is empty)
             goal = best + m_k
             cut = (c, goal + CUTOFF_SLACK * (1.0 + abs(best))) if np.isfinite(best) else None
-            model = leaves.node_model(pairs.ci, pairs.cj, a, b, relax=False, cutoff=cut)
+            model = leaves.node_model(pairs.ci, pairs.cj, a, b, relax=False, cutoff=cut,
+                                      obbt_binaries=obbt_binaries)  # fmt: skip
+            if model is None:  # the bound tightening's LPs proved the MILP infeasible: as below
+                lb[n] = max(lb[n], goal)
+                report.obbt_infeasible += 1
+                continue
             options = {**LEAF_MIP_OPTIONS, "mip_rel_gap": MIP_REL_GAP, "mip_abs_gap": MIP_ABS_GAP,
                        "time_limit": max(0.05, min(leaf_seconds, left))}  # fmt: skip
             out = DirectionSolver(model, options, sublevel=False).solve(c)

@@ -38,6 +38,7 @@ from shield.highs import new_highs
 from shield.verify.bounds import BOUND_ABS_TOL, BOUND_REL_TOL, interval_bounds
 from shield.verify.crown import linear_bounds
 from shield.verify.milp import PairModel
+from shield.verify.pair_bounds import tighten_bounds
 from shield.verify.uncertainty import Region, measurement_domain
 
 __all__ = ["LeafLPs", "LeafReport", "cut_positions", "target_box"]
@@ -47,7 +48,8 @@ __all__ = ["LeafLPs", "LeafReport", "cut_positions", "target_box"]
 class LeafReport:
     """What the LP phase did over a search: LPs solved, node models built, nodes proved empty,
     (node, direction) bounds raised, and raised to the best member known or above (``closed``),
-    CPU seconds of the thread (``time.thread_time``)."""
+    CPU seconds of the thread (``time.thread_time``); LPs of the node MILPs' bound tightening
+    (``obbt_lps``)."""
 
     lps: int = 0
     models: int = 0
@@ -55,6 +57,7 @@ class LeafReport:
     raised: int = 0
     closed: int = 0
     seconds: float = 0.0
+    obbt_lps: int = 0
 
 
 def target_box(
@@ -138,7 +141,8 @@ class LeafLPs:
         *,
         relax: bool = True,
         cutoff: tuple[NDArray[np.float64], float] | None = None,
-    ) -> PairModel:
+        obbt_binaries: int | None = None,
+    ) -> PairModel | None:
         """The pair model over node ``(a, b)`` (a superset of its states): its LP relaxation, or
         with ``relax=False`` the MILP (``ci``, ``cj``: the search's
         :class:`~shield.verify.cell_boxes.AgentCells`; ``cutoff``: :class:`PairModel`'s, the
@@ -154,7 +158,13 @@ class LeafLPs:
         is the cells' ``clip(s + e)`` on the components whose error a cell bounds and the whole
         measurement domain elsewhere: with one shared measurement, the own components of both
         ``i`` and ``j``; with independent measurements, each policy's own agent only (its view of
-        the partner has a noise draw of its own, which no cell bounds)."""
+        the partner has a noise draw of its own, which no cell bounds).
+
+        With ``obbt_binaries``, a MILP of at least that many binaries first has its neuron bounds
+        tightened by LPs over its own relaxation, cutoff and measured boxes included
+        (:func:`shield.verify.pair_bounds.tighten_bounds`; see :data:`~shield.verify.options.
+        LEAF_OBBT_BINARIES`); ``None`` is returned when those LPs prove that no state of the node
+        is kept (the MILP would be infeasible)."""
         system, nx = self.system, self.system.state_dim
         s_lo, s_hi = system.x_low.reshape(-1).copy(), system.x_high.reshape(-1).copy()
         box = {self.i: (ci.lo[a].copy(), ci.hi[a].copy()),
@@ -199,14 +209,27 @@ class LeafLPs:
             bounds[ag] = [(np.maximum(lo, cl[0]), np.maximum(np.minimum(hi, ch[0]),
                                                              np.maximum(lo, cl[0])))
                           for (lo, hi), (cl, ch) in zip(ib, lb, strict=True)]  # fmt: skip
+
+        def measured(model: PairModel) -> None:
+            # the measured boxes (the bounds above hold only there): one measurement seen by
+            # both policies, or the measurement of i then that of j (PairModel's order)
+            for y, ag in zip(model.y, (self.i, self.j), strict=False):
+                y_lo, y_hi = seen[ag]
+                model.arrays["col_lo"][y] = np.maximum(model.arrays["col_lo"][y], y_lo)
+                model.arrays["col_hi"][y] = np.minimum(model.arrays["col_hi"][y], y_hi)
+
         model = PairModel(system, self.networks, self.i, self.j, self.target, bounds,
                           relax=relax, region=region, cutoff=cutoff)  # fmt: skip
-        # the measured boxes (the bounds above hold only there): one measurement seen by both
-        # policies, or the measurement of i then that of j (PairModel's order)
-        for y, ag in zip(model.y, (self.i, self.j), strict=False):
-            y_lo, y_hi = seen[ag]
-            model.arrays["col_lo"][y] = np.maximum(model.arrays["col_lo"][y], y_lo)
-            model.arrays["col_hi"][y] = np.minimum(model.arrays["col_hi"][y], y_hi)
+        if not relax and obbt_binaries is not None and model.n_binaries >= obbt_binaries:
+            bounds, rep = tighten_bounds(system, self.networks, self.i, self.j, self.target,
+                                         bounds, region=region, cutoff=cutoff,
+                                         adjust=measured)  # fmt: skip
+            self.report.obbt_lps += rep.lps
+            if rep.infeasible:
+                return None
+            model = PairModel(system, self.networks, self.i, self.j, self.target, bounds,
+                              relax=False, region=region, cutoff=cutoff)  # fmt: skip
+        measured(model)
         return model
 
     def _entry(self, ci, cj, a: int, b: int, K: int):

@@ -27,6 +27,7 @@ __all__ = [
     "AUTO_MILP_SECONDS",
     "CELLS_DEFAULT_SECONDS",
     "LEAF_MIP_OPTIONS",
+    "LEAF_OBBT_BINARIES",
     "LEAF_SECONDS",
     "LEAVES_DEFAULT_SECONDS",
     "LEAVES_GAP",
@@ -105,6 +106,17 @@ every node MILP is cut off at the best member and proves that nothing of the nod
 bounds) they take 0.89-0.90x the seconds, in two interleaved rounds. On the reference pairs'
 MILPs the same two options give 0.99x and 0.98x (``bench_highs_options.py --sets
 current,+nofj-noac``), within noise, so the direction MILPs keep :data:`HIGHS_MIP_OPTIONS`."""
+LEAF_OBBT_BINARIES = 60
+"""``method="leaves"``: a node MILP with at least this many binaries (unstable neurons of the two
+policies) first has its neuron bounds tightened by LPs over its own relaxation, with the node's
+cutoff and measured boxes (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). The bounds over
+a node come from interval and linear bound propagation through every other agent anywhere in X;
+over the states that can reach the target below the cutoff they are much looser than they need
+be, and the big MILPs spend their time there: on ``vector-field-10`` pair (0, 1) a MILP of 66-73
+binaries took 6.3-8.4 s and 1.5-2.8 s tightened (the 0.3 s of LPs included). The tightening costs
+about 0.2-0.5 s a MILP, more than a small MILP takes (most are infeasible at the root in 0.2 s),
+hence the threshold: with it a part of 20 directions took 0.71x the seconds, side by side
+(docs/benchmarks.md)."""
 LEAVES_DEFAULT_SECONDS = 120.0
 """CPU seconds of the worker per direction of ``method="leaves"`` (and of ``"auto"``'s exact
 leaves) when no ``time_limit`` is given (:func:`shield.verify.cell_exact.close_directions`). On
@@ -190,6 +202,7 @@ class VerifyOptions:
             return {"method": "cells", "margin": CELL_MARGIN_RULE}
         if self.method == "leaves":  # the node MILPs use the default gaps
             return {"method": "leaves", "margin": CELL_MARGIN_RULE, "leaf_seconds": LEAF_SECONDS,
+                    "leaf_obbt_binaries": LEAF_OBBT_BINARIES,
                     "leaves_seconds": f"time limit, default {LEAVES_DEFAULT_SECONDS:g}"}
         out = {"mip_rel_gap": self.mip_rel_gap, "mip_abs_gap": self.mip_abs_gap,
                "obbt": self.obbt, "method": self.method}  # fmt: skip
@@ -197,7 +210,7 @@ class VerifyOptions:
             out.update(auto_milp_seconds=AUTO_MILP_SECONDS, auto_give_up=AUTO_GIVE_UP,
                        auto_leaves_seconds=f"{LEAVES_DEFAULT_SECONDS / AUTO_MILP_SECONDS:g} x MILP "
                        "time limit", leaf_seconds=LEAF_SECONDS,
-                       leaves_gap=LEAVES_GAP,
+                       leaf_obbt_binaries=LEAF_OBBT_BINARIES, leaves_gap=LEAVES_GAP,
                        auto_cells_seconds=f"min({CELLS_DEFAULT_SECONDS:g}, directions x MILP "
                        "time limit)", cells_margin=CELL_MARGIN_RULE)  # fmt: skip
         return out

@@ -11,7 +11,7 @@ weak-duality bound (:func:`shield.verify.bounds.safe_lp_lower_bound`) widened by
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import highspy
@@ -87,6 +87,7 @@ def tighten_bounds(
     rounds: int = 1,
     cutoff: tuple[NDArray[np.float64], float] | None = None,
     layers: Sequence[int] | None = None,
+    adjust: Callable[[PairModel], None] | None = None,
 ) -> tuple[dict[int, LayerBounds], TighteningReport]:
     """Optimisation-based bound tightening over the LP relaxation of the whole pair model.
 
@@ -105,6 +106,9 @@ def tighten_bounds(
     :param cutoff: ``(c, v)``: tighten over the sublevel set ``c . (p_j - p_i) <= v`` only
         (:class:`PairModel`'s ``cutoff``); the bounds then hold there, not over the whole set.
     :param layers: the layers to tighten (``None``: all; the raw outputs are the last layer).
+    :param adjust: called on each LP model before it is solved, to restrict it further (the
+        measured boxes of a cell search's node, :meth:`shield.verify.cell_leaves.LeafLPs.
+        node_model`); ``bounds`` must hold there, and the tightened bounds then hold there only.
     :return: the tightened bounds and a :class:`TighteningReport`. ``report.infeasible`` means the
         LP relaxation is infeasible (the MILP will be too); the bounds are then left as they were.
     """
@@ -120,6 +124,8 @@ def tighten_bounds(
     report.binaries_before = -1
     for k in [k for _ in range(max(1, int(rounds))) for k in sweep]:
         model = PairModel(system, networks, i, j, target, bounds, relax=True, **kwargs)
+        if adjust is not None:
+            adjust(model)
         if report.binaries_before < 0:  # the model of the bounds given (relax keeps the count)
             report.binaries_before = model.n_binaries
         model.attach(h)

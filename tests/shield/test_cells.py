@@ -279,6 +279,79 @@ def test_leaf_model_cuts_keep_every_state_that_reaches_the_target(vf_pair):
     assert min(reached.values()) > 100 and min(shrunk.values()) >= 4, (reached, shrunk)
 
 
+def _pre_activations(net: ReLUNetwork, y: np.ndarray) -> list[np.ndarray]:
+    """Every layer's pre-activations of ``net`` at inputs ``y`` (``(n, in)``), the raw outputs
+    last."""
+    out, h = [], y
+    for k, (W, bias) in enumerate(zip(net.weights, net.biases, strict=True)):
+        z = h @ W.T + bias
+        out.append(z)
+        h = np.maximum(z, 0.0) if k < len(net.weights) - 1 else z
+    return out
+
+
+def test_tightened_leaf_milp_keeps_every_state_that_reaches_the_target(vf_pair):
+    """A node MILP whose neuron bounds were tightened by LPs (``obbt_binaries=0``) on
+    ``vector-field-10`` grid nodes with a cutoff ``c . Δ <= v``: every sampled state of the node
+    that the real policies take into the target and that keeps the cutoff has all its
+    pre-activations, in both policies, inside the tightened bounds (or the node was proved empty
+    only where no sampled state is kept); the tightening removes binaries; and the MILP's
+    minimum is the untightened MILP's."""
+    from shield.verify.cell_boxes import AgentCells
+    from shield.verify.cell_leaves import LeafLPs
+    from shield.verify.cell_members import step_violation
+    from shield.verify.options import LEAF_MIP_OPTIONS
+    from shield.verify.search import DirectionSolver
+
+    system, nets = vf_pair
+    nx, D = system.state_dim, unit_directions(8)
+    H, d = system.collision.H, system.collision.d
+    cells = [AgentCells(system, nets[a], a, D) for a in (0, 1)]
+    grid = [c.initial(2.0) for c in cells]
+    centre = [0.5 * (c.lo[g, :2] + c.hi[g, :2]) for c, g in zip(cells, grid, strict=True)]
+    dist = np.linalg.norm(centre[1][None] - centre[0][:, None], axis=2)
+    near = np.argwhere(dist < 2.5)
+    rng = np.random.default_rng(11)
+    leaves = LeafLPs(system, nets, 0, 1, (H, d))
+    checked = fewer = solved = 0
+    for a, b in near[rng.choice(len(near), size=6, replace=False)]:
+        a, b = int(grid[0][a]), int(grid[1][b])
+        c = rng.normal(size=2)
+        c /= np.linalg.norm(c)
+        n = 40_000
+        st = rng.uniform(system.x_low, system.x_high, size=(n, *system.x_low.shape))
+        er = rng.uniform(-1.0, 1.0, size=st.shape) * system.eps
+        for agent, cell, k in ((0, cells[0], a), (1, cells[1], b)):
+            st[:, agent] = rng.uniform(cell.lo[k, :nx], cell.hi[k, :nx], size=(n, nx))
+            er[:, agent] = np.clip(rng.uniform(cell.lo[k, nx:], cell.hi[k, nx:], size=(n, nx)),
+                                   -system.eps[agent], system.eps[agent])  # fmt: skip
+        rel, viol = step_violation(system, nets, 0, 1, st, er, Polygon(H, d))
+        members = rel[viol <= 0.0] @ c
+        if len(members) < 50:
+            continue
+        v = float(np.quantile(members, 0.5))
+        keep = (viol <= 0.0) & (rel @ c <= v)
+        plain = leaves.node_model(cells[0], cells[1], a, b, relax=False, cutoff=(c, v))
+        tight = leaves.node_model(cells[0], cells[1], a, b, relax=False, cutoff=(c, v),
+                                  obbt_binaries=0)  # fmt: skip
+        assert tight is not None, "the node holds sampled states that keep the cutoff"
+        y = system.clip_state(st[keep] + er[keep]).reshape(int(keep.sum()), -1)
+        for agent in (0, 1):
+            for z, (lo, hi) in zip(_pre_activations(nets[agent], y), tight.bounds[agent],
+                                   strict=True):  # fmt: skip
+                assert np.all(z >= lo - 1e-9) and np.all(z <= hi + 1e-9)
+        checked += int(keep.sum())
+        fewer += tight.n_binaries < plain.n_binaries
+        if solved < 2:
+            options = {**LEAF_MIP_OPTIONS, "mip_rel_gap": 1e-6, "mip_abs_gap": 1e-7}
+            got = [DirectionSolver(m, options, sublevel=False).solve(c) for m in (plain, tight)]
+            assert [o.status for o in got] == ["optimal", "optimal"]
+            assert got[1].dual_bound == pytest.approx(got[0].dual_bound, abs=1e-5)
+            assert got[1].dual_bound <= members.min() + 1e-6
+            solved += 1
+    assert checked > 1_000 and fewer >= 2 and solved == 2, (checked, fewer, solved)
+
+
 @pytest.mark.parametrize(("measurement", "cut"),
                          [("shared", False), ("independent", False), ("shared", True)])
 def test_lp_leaf_model_holds_every_state_of_its_node(reference, measurement, cut):
