@@ -18,7 +18,9 @@ fraction of a second (:meth:`shield.verify.cell_leaves.LeafLPs.node_model`). Per
   node comes within ``m`` of the member, so its bound becomes ``v + m``; *optimal*, its bound
   is the MIP dual bound and the node is exact for ``c`` (when the MILP's point beats the
   member, it and the best point of its linear piece are offered as members: the real policies
-  decide); *stopped*, its bound is the dual bound and the node is split.
+  decide); *stopped*, its bound is the dual bound and the node is split. A MILP of
+  :data:`~shield.verify.options.LEAF_OBBT_BINARIES` binaries or more first tightens its neuron
+  bounds by LPs over its own relaxation; when those LPs are infeasible, so is the MILP.
 
 A direction ends when every open node that is not exact lies within ``gap`` of the best member,
 or when it has used its seconds: CPU seconds of the thread that runs the search and its MILPs
