@@ -11,7 +11,7 @@ from rebar_env.geometry import Polygon, unit_directions
 from rebar_env.scenarios import make_scenario
 from shield.certificate import STATUS_CELL_BOUND
 from shield.network import ReLUNetwork, load_network
-from shield.verify import cells
+from shield.verify import cells as cell_search
 from shield.verify.bounds import interval_bounds
 from shield.verify.cell_boxes import clipped_support_network
 from shield.verify.cells import cell_offsets
@@ -104,7 +104,7 @@ def test_the_time_limit_counts_the_cpu_seconds_of_the_thread_not_the_wall(refere
     the first round."""
     system, nets, D, _ = reference_case(reference, "double_integrator_epoch15")
     time_limit, slept = 4.0, []
-    split = cells._PairNodes.split
+    split = cell_search._PairNodes.split
 
     def blocked_once(self, nodes):
         if not slept:
@@ -112,7 +112,7 @@ def test_the_time_limit_counts_the_cpu_seconds_of_the_thread_not_the_wall(refere
             slept.append(True)
         return split(self, nodes)
 
-    monkeypatch.setattr(cells._PairNodes, "split", blocked_once)
+    monkeypatch.setattr(cell_search._PairNodes, "split", blocked_once)
     res = cell_offsets(system, nets, 0, 1, D, (system.collision.H, system.collision.d),
                        time_limit=time_limit, samples=20_000, max_rounds=3)  # fmt: skip
     assert slept and res.seconds > time_limit
@@ -226,39 +226,51 @@ def test_vector_field_lp_leaves_contain_every_sampled_member(vf_pair):
     assert np.all(res.members_min >= res.offsets)
 
 
-def test_leaf_model_cuts_keep_every_state_that_reaches_the_target(vf_pair):
-    """The node model's position boxes, cut by the target (``Δ + w_j - w_i`` in its box) and
-    by a cutoff ``c . Δ <= v``, hold every sampled state of the node that the real policies take
-    into the target (and that keeps ``c . Δ <= v``, ``v`` among theirs), on ``vector-field-10``
-    grid nodes whose cells lie 1.2-2.5 m apart; and each cut leaves the boxes smaller than the
-    cells in some of them."""
+def _sampled_nodes(system, nets, D, width: float, apart: tuple[float, float], count: int,
+                   seed: int):
+    """``count`` random nodes of a first grid of cells of ``width`` whose cells' centres lie
+    ``apart`` (open range) apart, each as ``(cells, a, b, c, s, e, Δ, violation)``: the two
+    agents' :class:`AgentCells`, the node's cells, a random unit direction, 40,000 true states
+    and errors with agents 0 and 1 in the cells (every other agent anywhere) and what the real
+    policies make of them (:func:`shield.verify.cell_members.step_violation`)."""
     from shield.verify.cell_boxes import AgentCells
-    from shield.verify.cell_leaves import LeafLPs
     from shield.verify.cell_members import step_violation
 
-    system, nets = vf_pair
-    nx, D = system.state_dim, unit_directions(8)
-    H, d = system.collision.H, system.collision.d
+    nx, n = system.state_dim, 40_000
     cells = [AgentCells(system, nets[a], a, D) for a in (0, 1)]
-    grid = [c.initial(1.0) for c in cells]
+    grid = [c.initial(width) for c in cells]
     centre = [0.5 * (c.lo[g, :2] + c.hi[g, :2]) for c, g in zip(cells, grid, strict=True)]
     dist = np.linalg.norm(centre[1][None] - centre[0][:, None], axis=2)
-    near = np.argwhere((dist > 1.2) & (dist < 2.5))
-    rng = np.random.default_rng(5)
-    leaves = LeafLPs(system, nets, 0, 1, (H, d))
-    reached, shrunk = {False: 0, True: 0}, {False: 0, True: 0}
-    for a, b in near[rng.choice(len(near), size=8, replace=False)]:
+    near = np.argwhere((dist > apart[0]) & (dist < apart[1]))
+    rng = np.random.default_rng(seed)
+    for a, b in near[rng.choice(len(near), size=count, replace=False)]:
         a, b = int(grid[0][a]), int(grid[1][b])
         c = rng.normal(size=2)
         c /= np.linalg.norm(c)
-        n = 40_000
         st = rng.uniform(system.x_low, system.x_high, size=(n, *system.x_low.shape))
         er = rng.uniform(-1.0, 1.0, size=st.shape) * system.eps
         for agent, cell, k in ((0, cells[0], a), (1, cells[1], b)):
             st[:, agent] = rng.uniform(cell.lo[k, :nx], cell.hi[k, :nx], size=(n, nx))
             er[:, agent] = np.clip(rng.uniform(cell.lo[k, nx:], cell.hi[k, nx:], size=(n, nx)),
                                    -system.eps[agent], system.eps[agent])  # fmt: skip
-        rel, viol = step_violation(system, nets, 0, 1, st, er, Polygon(H, d))
+        target = Polygon(system.collision.H, system.collision.d)
+        yield (cells, a, b, c, st, er, *step_violation(system, nets, 0, 1, st, er, target))
+
+
+def test_leaf_model_cuts_keep_every_state_that_reaches_the_target(vf_pair):
+    """The node model's position boxes, cut by the target (``Δ + w_j - w_i`` in its box) and
+    by a cutoff ``c . Δ <= v``, hold every sampled state of the node that the real policies take
+    into the target (and that keeps ``c . Δ <= v``, ``v`` among theirs), on ``vector-field-10``
+    grid nodes whose cells lie 1.2-2.5 m apart; and each cut leaves the boxes smaller than the
+    cells in some of them."""
+    from shield.verify.cell_leaves import LeafLPs
+
+    system, nets = vf_pair
+    nx, D = system.state_dim, unit_directions(8)
+    H, d = system.collision.H, system.collision.d
+    leaves = LeafLPs(system, nets, 0, 1, (H, d))
+    reached, shrunk = {False: 0, True: 0}, {False: 0, True: 0}
+    for cells, a, b, c, st, _, rel, viol in _sampled_nodes(system, nets, D, 1.0, (1.2, 2.5), 8, 5):
         rel_lo = cells[1].lo[b, :2] - cells[0].hi[a, :2]
         rel_hi = cells[1].hi[b, :2] - cells[0].lo[a, :2]
         ends = [f(c * rel_lo, c * rel_hi).sum() for f in (np.minimum, np.maximum)]
@@ -297,35 +309,17 @@ def test_tightened_leaf_milp_keeps_every_state_that_reaches_the_target(vf_pair):
     pre-activations, in both policies, inside the tightened bounds (or the node was proved empty
     only where no sampled state is kept); the tightening removes binaries; and the MILP's
     minimum is the untightened MILP's."""
-    from shield.verify.cell_boxes import AgentCells
     from shield.verify.cell_leaves import LeafLPs
-    from shield.verify.cell_members import step_violation
     from shield.verify.options import LEAF_MIP_OPTIONS
     from shield.verify.search import DirectionSolver
 
     system, nets = vf_pair
-    nx, D = system.state_dim, unit_directions(8)
+    D = unit_directions(8)
     H, d = system.collision.H, system.collision.d
-    cells = [AgentCells(system, nets[a], a, D) for a in (0, 1)]
-    grid = [c.initial(2.0) for c in cells]
-    centre = [0.5 * (c.lo[g, :2] + c.hi[g, :2]) for c, g in zip(cells, grid, strict=True)]
-    dist = np.linalg.norm(centre[1][None] - centre[0][:, None], axis=2)
-    near = np.argwhere(dist < 2.5)
-    rng = np.random.default_rng(11)
     leaves = LeafLPs(system, nets, 0, 1, (H, d))
     checked = fewer = solved = 0
-    for a, b in near[rng.choice(len(near), size=6, replace=False)]:
-        a, b = int(grid[0][a]), int(grid[1][b])
-        c = rng.normal(size=2)
-        c /= np.linalg.norm(c)
-        n = 40_000
-        st = rng.uniform(system.x_low, system.x_high, size=(n, *system.x_low.shape))
-        er = rng.uniform(-1.0, 1.0, size=st.shape) * system.eps
-        for agent, cell, k in ((0, cells[0], a), (1, cells[1], b)):
-            st[:, agent] = rng.uniform(cell.lo[k, :nx], cell.hi[k, :nx], size=(n, nx))
-            er[:, agent] = np.clip(rng.uniform(cell.lo[k, nx:], cell.hi[k, nx:], size=(n, nx)),
-                                   -system.eps[agent], system.eps[agent])  # fmt: skip
-        rel, viol = step_violation(system, nets, 0, 1, st, er, Polygon(H, d))
+    nodes = _sampled_nodes(system, nets, D, 2.0, (-1.0, 2.5), 6, 11)
+    for cells, a, b, c, st, er, rel, viol in nodes:
         members = rel[viol <= 0.0] @ c
         if len(members) < 50:
             continue
