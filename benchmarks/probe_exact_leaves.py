@@ -5,7 +5,7 @@
         [--which 0,3] [--leaf-seconds 1] [--lp] [--budget 600]
     .venv/bin/python benchmarks/probe_exact_leaves.py pieces [--width 1] [--nodes 6] [--cap 3000]
     .venv/bin/python benchmarks/probe_exact_leaves.py milps [--part 20:40] [--every 15]
-        [--rounds 2]
+        [--rounds 2] [--obbt-binaries 60|none]
 
 Pair (0, 1) with the paper's [20, 20] policies. A *node* is a pair of cells of the two agents'
 own states (positions in a box of side ``width``, velocities and measurement errors whole); the
@@ -27,8 +27,9 @@ other agent anywhere in X) has far fewer binaries than the whole pair's 88.
   ``--cap`` LPs a node; ``+``: the cap was hit), the LPs and seconds it took.
 
 * ``milps``: one part of ``--method leaves`` as a worker runs it (directions ``--part`` of 40,
-  :func:`shield.verify.cells.cell_offsets` with exact leaves and the verifier's options): the
-  node MILPs per direction, where their seconds go (building the model, HiGHS), their statuses
+  :func:`shield.verify.cells.cell_offsets` with exact leaves and the verifier's options, or
+  another ``--obbt-binaries``): the node MILPs per direction, where their seconds go (building
+  the model with its bound tightening, HiGHS), their statuses
   and branch-and-bound nodes; then every ``--every``-th node MILP, kept as it was solved, is
   solved again under each HiGHS option set of ``OPTION_SETS`` in turn (``--rounds`` rounds, the
   order alternating), with the ratio of the seconds per round and whether statuses and dual
@@ -54,6 +55,7 @@ from shield.verify.cell_boxes import AgentCells
 from shield.verify.cell_leaves import LeafLPs
 from shield.verify.cell_members import Members, member_pieces
 from shield.verify.cell_steps import leaves_grid_width
+from shield.verify.options import LEAF_OBBT_BINARIES
 from shield.verify.rebar import MIP_ABS_GAP, MIP_REL_GAP
 from shield.verify.search import DirectionSolver
 from shield.verify.uncertainty import noise_radius
@@ -247,7 +249,7 @@ OPTION_SETS = {
 """``milps``: option sets over :data:`shield.verify.options.LEAF_MIP_OPTIONS` (the first is it)."""
 
 
-def milps(part: tuple[int, int], every: int, rounds: int) -> None:
+def milps(part: tuple[int, int], every: int, rounds: int, obbt_binaries: int | None) -> None:
     """The node MILPs of one part of ``--method leaves`` (the module docstring's ``milps``)."""
     import highspy
 
@@ -283,7 +285,8 @@ def milps(part: tuple[int, int], every: int, rounds: int) -> None:
     t0 = time.perf_counter()
     try:
         res = cells.cell_offsets(system, nets, 0, 1, D, target, max_rounds=0, exact_seconds=120.0,
-                                 initial_width=leaves_grid_width(target))  # as the verifier
+                                 initial_width=leaves_grid_width(target),  # as the verifier
+                                 obbt_binaries=obbt_binaries)  # fmt: skip
     finally:
         cell_exact.DirectionSolver, LeafLPs.node_model = base, node_model
     rows = [r for r in rows if "run" in r]
@@ -295,7 +298,8 @@ def milps(part: tuple[int, int], every: int, rounds: int) -> None:
     print("MILPs per direction (degrees: count):", per)
     for st in sorted({r["status"] for r in rows}):
         sel = [r for r in rows if r["status"] == st]
-        print(f"  {st}: {len(sel)}, build median {np.median([r['build'] for r in sel]):.4f} s, "
+        build = np.median([r["build"] for r in sel])
+        print(f"  {st}: {len(sel)}, build (with bound tightening) median {build:.4f} s, "
               f"HiGHS median {np.median([r['run'] for r in sel]):.3f} s, "
               f"sum {sum(r['run'] for r in sel):.1f} s, B&B nodes median "
               f"{np.median([r['nodes'] for r in sel]):.0f}")  # fmt: skip
@@ -346,10 +350,14 @@ def main() -> None:
     m.add_argument("--part", default="20:40")
     m.add_argument("--every", type=int, default=15)
     m.add_argument("--rounds", type=int, default=2)
+    m.add_argument("--obbt-binaries", default=str(LEAF_OBBT_BINARIES),
+                   help="node MILPs of this many binaries or more tighten their bounds first "
+                   "(LEAF_OBBT_BINARIES; 'none': never)")
     args = ap.parse_args()
     if args.mode == "milps":
         lo, hi = (int(x) for x in args.part.split(":"))
-        milps((lo, hi), args.every, args.rounds)
+        obbt = None if args.obbt_binaries == "none" else int(args.obbt_binaries)
+        milps((lo, hi), args.every, args.rounds, obbt)
     elif args.mode == "pieces":
         pieces(args.width, args.nodes, args.cap)
     elif args.mode == "size":

@@ -56,7 +56,7 @@ from shield.verify.cell_boxes import AgentCells, GrowingRows
 from shield.verify.cell_exact import PROOF_MARGIN, ExactReport, close_directions
 from shield.verify.cell_leaves import LeafLPs, LeafReport, target_box
 from shield.verify.cell_members import Members, member_pieces, sample_nodes
-from shield.verify.options import LEAF_SECONDS, LEAVES_GAP
+from shield.verify.options import LEAF_OBBT_BINARIES, LEAF_SECONDS, LEAVES_GAP
 from shield.verify.rbpua import sample_states
 
 __all__ = ["CellSearchResult", "cell_offsets"]
@@ -237,6 +237,7 @@ def cell_offsets(
     exact_seconds: float | None = None,
     leaf_seconds: float = LEAF_SECONDS,
     proof_margin: float = PROOF_MARGIN,
+    obbt_binaries: int | None = LEAF_OBBT_BINARIES,
     exact_give_up: bool = False,
     progress: Callable[[int], Any] | None = None,
 ) -> CellSearchResult:
@@ -289,6 +290,8 @@ def cell_offsets(
         (:data:`~shield.verify.options.LEAF_SECONDS`).
     :param proof_margin: how far above the best member a node's MILP proves its bound there
         (:data:`shield.verify.cell_exact.PROOF_MARGIN`).
+    :param obbt_binaries: a node MILP there of at least this many binaries first tightens its
+        neuron bounds by LPs (:data:`~shield.verify.options.LEAF_OBBT_BINARIES`; ``None``: never).
     :param exact_give_up: the exact search stops after the first direction that ends at its
         ``exact_seconds`` without closing (``give_up`` of
         :func:`~shield.verify.cell_exact.close_directions`).
@@ -383,6 +386,7 @@ def cell_offsets(
             leaves = LeafLPs(system, networks, i, j, (H, d))
         exact = close_directions(pairs, leaves, members, pieces, float(exact_seconds),
                                  leaf_seconds=leaf_seconds, gap=gap, margin=proof_margin,
+                                 obbt_binaries=obbt_binaries,
                                  give_up=exact_give_up,
                                  progress=lambda n: report(reported + n, True))  # fmt: skip
         pairs.upper = np.minimum(pairs.upper, members.value)

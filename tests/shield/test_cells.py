@@ -306,9 +306,9 @@ def test_tightened_leaf_milp_keeps_every_state_that_reaches_the_target(vf_pair):
     """A node MILP whose neuron bounds were tightened by LPs (``obbt_binaries=0``) on
     ``vector-field-10`` grid nodes with a cutoff ``c . Δ <= v``: every sampled state of the node
     that the real policies take into the target and that keeps the cutoff has all its
-    pre-activations, in both policies, inside the tightened bounds (or the node was proved empty
-    only where no sampled state is kept); the tightening removes binaries; and the MILP's
-    minimum is the untightened MILP's."""
+    pre-activations, in both policies, inside the tightened bounds (and the tightening never
+    calls such a node empty); the tightening removes binaries; and the MILP's minimum is the
+    untightened MILP's."""
     from shield.verify.cell_leaves import LeafLPs
     from shield.verify.options import LEAF_MIP_OPTIONS
     from shield.verify.search import DirectionSolver
