@@ -20,6 +20,12 @@ directions, whose MILPs HiGHS does not close (docs/benchmarks.md): the verifier 
 with a 1 s limit, and each solver then gets ``--time-limit`` seconds a MILP (default 120 for
 ``vf``, none for the reference pairs). Its rows also give how many MILPs each solver closed and
 the largest gap ``objective - bound`` it left.
+
+The case ``vf-nodes`` is the node MILPs of ``--method leaves`` on that pair (its 40 directions in
+the two parts the workers run, :mod:`shield.verify.cell_exact`): every 4th node MILP, recorded
+as the search is about to solve it, each solver then getting at most 20 s a MILP, HiGHS with the
+node MILPs' own options (``LEAF_MIP_OPTIONS``). Nearly all are proofs that a node cannot come
+within the margin of the member (infeasible), which count as closed.
 """
 
 from __future__ import annotations
@@ -43,7 +49,13 @@ from rebar_env.geometry import unit_directions  # noqa: E402
 from rebar_env.scenarios import make_scenario  # noqa: E402
 from shield.highs import new_highs  # noqa: E402
 from shield.network import load_network  # noqa: E402
-from shield.verify.options import HIGHS_MIP_OPTIONS, MIP_ABS_GAP, MIP_REL_GAP  # noqa: E402
+from shield.verify.options import (  # noqa: E402
+    HIGHS_MIP_OPTIONS,
+    LEAF_MIP_OPTIONS,
+    LEAF_OBBT_BINARIES,
+    MIP_ABS_GAP,
+    MIP_REL_GAP,
+)
 from shield.verify.rebar import verify_pair  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "reference"
@@ -53,6 +65,8 @@ VF_POLICIES = [SHARED / "rebar-policies" / "potential_field_10_agent_20" / f"avo
                for k in range(1, 11)]  # fmt: skip
 VF_DIRECTIONS = 8
 VF_DEFAULT_SECONDS = 120.0
+VF_NODE_EVERY = 4
+VF_NODE_SECONDS = 20.0
 
 
 def _case(case: str) -> tuple:
@@ -67,6 +81,43 @@ def _case(case: str) -> tuple:
     nets = [load_network(SHARED / p) for p in c["policies"]]
     kw = dict(next_state_in_domain=True)
     return make_scenario(scenario).system, nets, np.asarray(c["directions"]), kw
+
+
+def export_node_milps(folder: Path) -> list[tuple[Path, np.ndarray, float]]:
+    """Every :data:`VF_NODE_EVERY`-th node MILP of ``--method leaves`` on ``vector-field-10``
+    pair (0, 1) (both parts of its 40 directions, as the workers run them) as ``(mps file, no
+    starting point, 0)``."""
+    from shield.verify import cell_exact, cells
+    from shield.verify.cell_steps import leaves_grid_width
+
+    system = make_scenario("vector-field-10").system
+    nets = [load_network(p) for p in VF_POLICIES]
+    target = (system.collision.H, system.collision.d)
+    files: list[tuple[Path, np.ndarray, float]] = []
+    seen = [0]
+    base = cell_exact.DirectionSolver
+
+    class Recording(base):  # type: ignore[misc, valid-type]
+        def _run(self, model, h, direction, start, t0):
+            seen[0] += 1
+            if seen[0] % VF_NODE_EVERY == 0:
+                path = folder / f"vf-nodes_{len(files):03d}.mps"
+                cols = model.objective_columns().astype(np.int32)
+                h.changeColsCost(len(cols), cols, model.direction_cost(direction))
+                h.writeModel(str(path))
+                files.append((path, np.zeros(0), 0.0))
+            return super()._run(model, h, direction, start, t0)
+
+    D = unit_directions(40)
+    cell_exact.DirectionSolver = Recording
+    try:
+        for part in np.array_split(np.arange(len(D)), 2):
+            cells.cell_offsets(system, nets, 0, 1, D[part], target, max_rounds=0,
+                               exact_seconds=120.0, initial_width=leaves_grid_width(target),
+                               obbt_binaries=LEAF_OBBT_BINARIES)  # fmt: skip
+    finally:
+        cell_exact.DirectionSolver = base
+    return files
 
 
 def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np.ndarray, float]]:
@@ -111,19 +162,23 @@ def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np
 
 
 Solved = tuple[float, int, float, float]  # seconds, nodes, dual bound, objective (inf: none)
+# an infeasible MILP: dual bound and objective both inf (closed; bounds compared where finite)
+_HIGHS_OPTIONS = dict(HIGHS_MIP_OPTIONS)  # the node MILPs' own for vf-nodes (main)
 
 
 def solve_highs(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
     limit = {} if seconds is None else {"time_limit": seconds}
-    h = new_highs(**HIGHS_MIP_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, **limit)
+    h = new_highs(**_HIGHS_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, **limit)
     h.readModel(str(path))
     if len(x):
         h.setSolution(len(x), np.arange(len(x), dtype=np.int32), x)
     t = time.perf_counter()
     h.run()
-    info = h.getInfo()
+    seconds, info = time.perf_counter() - t, h.getInfo()
+    if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:  # its dual bound may be finite
+        return seconds, int(info.mip_node_count), np.inf, np.inf
     found = info.primal_solution_status == highspy.kSolutionStatusFeasible
-    return (time.perf_counter() - t, int(info.mip_node_count), float(info.mip_dual_bound),
+    return (seconds, int(info.mip_node_count), float(info.mip_dual_bound),
             float(info.objective_function_value) if found else np.inf)  # fmt: skip
 
 
@@ -174,7 +229,10 @@ def solve_gurobi(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
                 v.Start = x[int(v.VarName[1:])]
     t = time.perf_counter()
     m.optimize()
-    return (time.perf_counter() - t, int(m.NodeCount), float(m.ObjBound),
+    seconds = time.perf_counter() - t
+    if m.Status in (gp.GRB.INFEASIBLE, gp.GRB.INF_OR_UNBD):  # every column is bounded
+        return seconds, int(m.NodeCount), np.inf, np.inf
+    return (seconds, int(m.NodeCount), float(m.ObjBound),
             float(m.ObjVal) if m.SolCount else np.inf)  # fmt: skip
 
 
@@ -193,7 +251,7 @@ def _available() -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default="si,di", help="comma list of si, di, vf")
+    p.add_argument("--cases", default="si,di", help="comma list of si, di, vf, vf-nodes")
     p.add_argument("--time-limit", type=float, default=None,
                    help=f"seconds a MILP per solver (default: none; {VF_DEFAULT_SECONDS:g} for vf)")
     p.add_argument("--json", default=None, help="write the figures here")
@@ -203,12 +261,17 @@ def main(argv=None) -> int:
     results: dict = {}
     for case in args.cases.split(","):
         limit = args.time_limit
-        if limit is None and case == "vf":
-            limit = VF_DEFAULT_SECONDS
+        if limit is None and case in ("vf", "vf-nodes"):
+            limit = VF_NODE_SECONDS if case == "vf-nodes" else VF_DEFAULT_SECONDS
+        _HIGHS_OPTIONS.clear()
+        _HIGHS_OPTIONS.update(LEAF_MIP_OPTIONS if case == "vf-nodes" else HIGHS_MIP_OPTIONS)
         results[case] = {}
-        for sets, sublevel in (("whole set", False), ("sublevel sets", True)):
+        kinds = ((("whole set", False),) if case == "vf-nodes"
+                 else (("whole set", False), ("sublevel sets", True)))  # fmt: skip
+        for sets, sublevel in kinds:
             with tempfile.TemporaryDirectory() as tmp:
-                files = export_milps(case, Path(tmp), sublevel)
+                files = (export_node_milps(Path(tmp)) if case == "vf-nodes"
+                         else export_milps(case, Path(tmp), sublevel))  # fmt: skip
                 rows = {name: {"seconds": 0.0, "nodes": 0, "max_bound_diff": 0.0, "closed": 0,
                                "max_gap": 0.0} for name in solvers}  # fmt: skip
                 for k, (path, x, tightening) in enumerate(files):
@@ -219,12 +282,20 @@ def main(argv=None) -> int:
                         r = rows[name]
                         r["seconds"] += seconds + tightening
                         r["nodes"] += nodes
-                        gap = objective - bound
-                        r["max_gap"] = max(r["max_gap"], gap)
-                        r["closed"] += int(gap <= MIP_ABS_GAP + MIP_REL_GAP * abs(objective))
+                        if bound == np.inf:  # infeasible: closed
+                            r["closed"] += 1
+                        elif objective == np.inf:  # stopped with no solution: not closed
+                            r["max_gap"] = np.inf
+                        else:
+                            gap = objective - bound
+                            r["max_gap"] = max(r["max_gap"], gap)
+                            r["closed"] += int(gap <= MIP_ABS_GAP + MIP_REL_GAP * abs(objective))
                         bounds[name] = bound
                     for name in solvers:
-                        diff = abs(bounds[name] - bounds["highs"])
+                        if np.isfinite(bounds[name]) and np.isfinite(bounds["highs"]):
+                            diff = abs(bounds[name] - bounds["highs"])
+                        else:  # both infeasible, or one proved what the other did not
+                            diff = 0.0 if bounds[name] == bounds["highs"] else np.inf
                         rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
             results[case][sets] = {"milps": len(files), "time_limit": limit, **rows}
             print(f"{case}, MILPs over the {sets}: {len(files)} (one thread each"
