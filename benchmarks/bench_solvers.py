@@ -253,7 +253,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default="si,di", help="comma list of si, di, vf, vf-nodes")
     p.add_argument("--time-limit", type=float, default=None,
-                   help=f"seconds a MILP per solver (default: none; {VF_DEFAULT_SECONDS:g} for vf)")
+                   help=f"seconds a MILP per solver (default: none; {VF_DEFAULT_SECONDS:g} for "
+                   f"vf, {VF_NODE_SECONDS:g} for vf-nodes)")  # fmt: skip
     p.add_argument("--json", default=None, help="write the figures here")
     args = p.parse_args(argv)
     solvers = _available()
@@ -266,7 +267,7 @@ def main(argv=None) -> int:
         _HIGHS_OPTIONS.clear()
         _HIGHS_OPTIONS.update(LEAF_MIP_OPTIONS if case == "vf-nodes" else HIGHS_MIP_OPTIONS)
         results[case] = {}
-        kinds = ((("whole set", False),) if case == "vf-nodes"
+        kinds = ((("nodes of the exact leaves", False),) if case == "vf-nodes"
                  else (("whole set", False), ("sublevel sets", True)))  # fmt: skip
         for sets, sublevel in kinds:
             with tempfile.TemporaryDirectory() as tmp:
@@ -298,12 +299,13 @@ def main(argv=None) -> int:
                             diff = 0.0 if bounds[name] == bounds["highs"] else np.inf
                         rows[name]["max_bound_diff"] = max(rows[name]["max_bound_diff"], diff)
             results[case][sets] = {"milps": len(files), "time_limit": limit, **rows}
-            print(f"{case}, MILPs over the {sets}: {len(files)} (one thread each"
+            print(f"{case}, MILPs of the {sets}: {len(files)} (one thread each"
                   f"{', seconds with the tightening before each' if sublevel else ''}"
                   f"{f', at most {limit:g} s each' if limit is not None else ''})")
             for name, r in rows.items():
-                ratio = r["seconds"] / results[case]["whole set"]["highs"]["seconds"]
-                print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS on the whole set)"
+                first = kinds[0][0]
+                ratio = r["seconds"] / results[case][first]["highs"]["seconds"]
+                print(f"  {name:<7} {r['seconds']:7.2f} s ({ratio:4.2f}x HiGHS on the {first})"
                       f"  nodes {r['nodes']:>7}  closed {r['closed']}/{len(files)}  largest gap "
                       f"{r['max_gap']:.2e}  max |bound - HiGHS| "
                       f"{r['max_bound_diff']:.1e}")  # fmt: skip
