@@ -31,6 +31,7 @@ within the margin of the member (infeasible), which count as closed.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -163,12 +164,15 @@ def export_milps(case: str, folder: Path, sublevel: bool) -> list[tuple[Path, np
 
 Solved = tuple[float, int, float, float]  # seconds, nodes, dual bound, objective (inf: none)
 # an infeasible MILP: dual bound and objective both inf (closed; bounds compared where finite)
-_HIGHS_OPTIONS = dict(HIGHS_MIP_OPTIONS)  # the node MILPs' own for vf-nodes (main)
 
 
-def solve_highs(path: Path, x: np.ndarray, seconds: float | None) -> Solved:
+def solve_highs(
+    path: Path, x: np.ndarray, seconds: float | None, options: dict | None = None
+) -> Solved:
+    """``options``: HiGHS options (default :data:`HIGHS_MIP_OPTIONS`)."""
     limit = {} if seconds is None else {"time_limit": seconds}
-    h = new_highs(**_HIGHS_OPTIONS, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, **limit)
+    opts = HIGHS_MIP_OPTIONS if options is None else options
+    h = new_highs(**opts, mip_rel_gap=MIP_REL_GAP, mip_abs_gap=MIP_ABS_GAP, **limit)
     h.readModel(str(path))
     if len(x):
         h.setSolution(len(x), np.arange(len(x), dtype=np.int32), x)
@@ -264,8 +268,9 @@ def main(argv=None) -> int:
         limit = args.time_limit
         if limit is None and case in ("vf", "vf-nodes"):
             limit = VF_NODE_SECONDS if case == "vf-nodes" else VF_DEFAULT_SECONDS
-        _HIGHS_OPTIONS.clear()
-        _HIGHS_OPTIONS.update(LEAF_MIP_OPTIONS if case == "vf-nodes" else HIGHS_MIP_OPTIONS)
+        run = dict(solvers)
+        if case == "vf-nodes":  # the node MILPs' own options
+            run["highs"] = functools.partial(solve_highs, options=LEAF_MIP_OPTIONS)
         results[case] = {}
         kinds = ((("nodes of the exact leaves", False),) if case == "vf-nodes"
                  else (("whole set", False), ("sublevel sets", True)))  # fmt: skip
@@ -279,7 +284,7 @@ def main(argv=None) -> int:
                     names = list(solvers) if k % 2 == 0 else list(solvers)[::-1]  # take turns
                     bounds = {}
                     for name in names:
-                        seconds, nodes, bound, objective = solvers[name](path, x, limit)
+                        seconds, nodes, bound, objective = run[name](path, x, limit)
                         r = rows[name]
                         r["seconds"] += seconds + tightening
                         r["nodes"] += nodes
